@@ -1,0 +1,137 @@
+r"""Least-squares identification of a linear model from episode buffers.
+
+Fits ``x_{i+1} = P [x_i; u_i]`` over the valid rows of a buffer and decomposes ``P``
+as the paper's Euler model ``P = [I + dt A, dt B]``:
+
+.. math::  A = (P_x - I) / dt, \quad B = P_u / dt.
+
+The solve is an SVD of the (masked) regressor matrix in float64 (``jax.enable_x64``
+inside the call), never an explicit inverse of the Gram matrix; singular values below
+``RCOND * s_max`` are truncated, and the rank, condition number and residual are
+returned with the fit. Fault estimates are ``F_A = A_t A_s^+`` and ``F_B = B_t B_s^+``.
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxtransfer import _checks
+from jaxtransfer.systems.base import Fault
+
+RCOND = 1e-6
+"""Relative singular-value cut-off: about ten float32 epsilons, the data's precision."""
+
+
+class FitDiagnostics(NamedTuple):
+    """Attributes: ``rank`` of ``[x, u]`` (int), ``condition`` number ``s_max/s_min``
+    (inf when rank-deficient), ``residual`` RMS of ``x_next - P [x; u]`` over valid rows."""
+
+    rank: jax.Array
+    condition: jax.Array
+    residual: jax.Array
+
+
+def _fit_core(x, u, x_next, mask, dt):
+    """``(A, B, FitDiagnostics)`` for ``x: (T, n)``, ``u: (T, m)``; no checks, jit/vmap-safe."""
+    n = x.shape[-1]
+    dtype = jnp.result_type(x, u, x_next)
+    with jax.enable_x64(True):
+        w = jnp.asarray(mask, jnp.float64)[:, None]
+        Z = jnp.concatenate([x, u], axis=-1).astype(jnp.float64) * w
+        Y = jnp.asarray(x_next, jnp.float64) * w
+        U, s, Vt = jnp.linalg.svd(Z, full_matrices=False)
+        keep = s > RCOND * s[0]
+        s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+        P_T = Vt.T @ (s_inv[:, None] * (U.T @ Y))  # (n + m, n): Y ~ Z P^T
+        P = P_T.T
+        A = (P[:, :n] - jnp.eye(n)) / dt
+        B = P[:, n:] / dt
+        rank = keep.sum().astype(jnp.int32)
+        condition = jnp.where(keep[-1], s[0] / s[-1], jnp.inf)
+        count = jnp.maximum(w.sum(), 1.0)
+        residual = jnp.sqrt(jnp.sum((Y - Z @ P_T) ** 2) / (count * n))
+        return (
+            A.astype(dtype),
+            B.astype(dtype),
+            FitDiagnostics(rank, condition.astype(dtype), residual.astype(dtype)),
+        )
+
+
+fit_linear_batched = jax.jit(jax.vmap(_fit_core, in_axes=(0, 0, 0, 0, None)))
+"""``fit_linear`` over a leading batch axis (e.g. faults), without boundary checks:
+``x: (N, T, n)``, ``u: (N, T, m)``, ``x_next: (N, T, n)``, ``mask: (N, T)``, ``dt``.
+Rank deficiency shows in ``diagnostics.rank`` instead of raising."""
+
+
+def fit_linear(x, u, x_next, dt: float, mask=None):
+    """Fit ``x_next = x + dt (A x + B u)`` by least squares.
+
+    Args:
+        x: ``(T, n)`` states. u: ``(T, m)`` actions applied. x_next: ``(T, n)`` next
+            states. dt: the sampling interval. mask: ``(T,)`` bool, rows to use (padded
+            or post-termination rows False); all rows by default.
+
+    Returns:
+        ``(A: (n, n), B: (n, m), FitDiagnostics)``.
+
+    Raises:
+        ValueError: naming the argument, for mismatched shapes, NaN/inf, ``dt <= 0``,
+            fewer valid rows than ``n + m``, or regressors ``[x, u]`` of deficient rank
+            (e.g. all-zero or constant-proportional actions), which leave ``(A, B)``
+            undetermined.
+
+    Examples:
+        >>> import numpy as np
+        >>> rng = np.random.default_rng(0)
+        >>> x, u = rng.normal(size=(50, 1)), rng.normal(size=(50, 1))
+        >>> A, B, info = fit_linear(x, u, x + 0.1 * (-2 * x + 3 * u), dt=0.1)
+        >>> np.round(np.asarray(A), 4).tolist(), np.round(np.asarray(B), 4).tolist()
+        ([[-2.0]], [[3.0]])
+    """
+    x = _checks.array("x", x, ndim=2)
+    u = _checks.array("u", u, ndim=2)
+    x_next = _checks.array("x_next", x_next, ndim=2)
+    T, n = x.shape
+    m = u.shape[1]
+    if u.shape[0] != T:
+        raise ValueError(f"u must have {T} rows like x, got shape {tuple(u.shape)}")
+    if x_next.shape != (T, n):
+        raise ValueError(f"x_next must have shape {(T, n)} like x, got {tuple(x_next.shape)}")
+    if not dt > 0 or not np.isfinite(dt):
+        raise ValueError(f"dt must be a positive number, got {dt}")
+    mask = np.ones(T, bool) if mask is None else _checks.array("mask", mask, ndim=1)
+    if mask.shape != (T,):
+        raise ValueError(f"mask must have shape {(T,)}, got {tuple(mask.shape)}")
+    if not any(_checks.is_traced(v) for v in (x, u, x_next, mask)):
+        valid = np.asarray(mask, bool)
+        if valid.sum() < n + m:
+            raise ValueError(
+                f"mask leaves {int(valid.sum())} valid rows; at least n + m = {n + m} needed"
+            )
+        Z = np.concatenate([x, u], axis=1)[valid].astype(np.float64)
+        s = np.linalg.svd(Z, compute_uv=False)
+        rank = int((s > RCOND * s[0]).sum()) if s[0] > 0 else 0
+        if rank < n + m:
+            zero_u = not np.any(u[valid])
+            hint = " (u is all zero)" if zero_u else " (inputs are not exciting)"
+            raise ValueError(
+                f"identification data is rank-deficient: [x, u] has rank {rank} < "
+                f"n + m = {n + m}{hint}; (A, B) is not determined"
+            )
+    return _fit_core(x, u, x_next, mask, dt)
+
+
+def estimate_fault(A_s, B_s, A_t, B_t) -> Fault:
+    """``Fault(F_A = A_t A_s^+, F_B = B_t B_s^+)`` from source and target models.
+
+    For ``m < n``, ``F_B`` is the minimum-norm gain with ``F_B B_s = B_t`` (rank m).
+    Shapes: ``A_*: (..., n, n)``, ``B_*: (..., n, m)`` -> ``F_A, F_B: (..., n, n)``.
+    """
+    dtype = jnp.result_type(A_s, B_s, A_t, B_t)
+    with jax.enable_x64(True):
+        A_s, B_s, A_t, B_t = (jnp.asarray(v, jnp.float64) for v in (A_s, B_s, A_t, B_t))
+        F_A = A_t @ jnp.linalg.pinv(A_s)
+        F_B = B_t @ jnp.linalg.pinv(B_s)
+        return Fault(F_A=F_A.astype(dtype), F_B=F_B.astype(dtype))

@@ -1,0 +1,52 @@
+"""Damped pendulum regulated about its hanging equilibrium: ``x = [theta, theta_dot]``.
+
+``theta_ddot = -(g/l) sin(theta) - k_f theta_dot/(m l^2) + u/(m l^2)``; ``theta = 0`` is
+the bottom (stable). ``Q = diag(10, 0.1)`` is the authors' code value (the paper says I).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxtransfer.systems.base import System, rotation_fault
+
+
+@struct.dataclass
+class PendulumParams:
+    """Attributes: ``m`` bob mass, ``l`` length, ``g`` gravity, ``k_f`` friction."""
+
+    m: float = 0.1
+    l: float = 1.0  # noqa: E741
+    g: float = 10.0
+    k_f: float = 0.02
+
+
+def drift(params: PendulumParams, x: jax.Array) -> jax.Array:
+    """``f(x) = [theta_dot, -(g/l) sin theta - k_f theta_dot/(m l^2)]``: ``(2,)``."""
+    theta, omega = x[0], x[1]
+    inertia = params.m * params.l**2
+    return jnp.stack(
+        [omega, -(params.g / params.l) * jnp.sin(theta) - params.k_f * omega / inertia]
+    )
+
+
+def input_field(params: PendulumParams, x: jax.Array) -> jax.Array:
+    """``g(x) = [[0], [1/(m l^2)]]``: ``(2, 1)``."""
+    inertia = params.m * params.l**2
+    return jnp.stack([jnp.zeros((), x.dtype), 1.0 / inertia + jnp.zeros((), x.dtype)])[
+        :, None
+    ]
+
+
+SYSTEM = System(
+    name="pendulum",
+    state_dim=2,
+    action_dim=1,
+    drift=drift,
+    input_field=input_field,
+    angle_index=0,
+    nominal_params=PendulumParams(),
+    paper_fault=rotation_fault(np.pi / 4, 0.8, np.pi, 0.5),
+    Q=np.diag([10.0, 0.1]).astype(np.float32),
+)

@@ -1,0 +1,125 @@
+r"""The policy transform: make the target system see the source's state change.
+
+With source model ``(A_s, B_s)`` and target model ``(A_t, B_t)``, matching
+``A_t x + B_t u_t = A_s x + B_s u_s`` in the least-squares sense gives
+
+.. math::  u_t = S x + M u_s, \quad S = B_t^+ (A_s - A_t), \quad M = B_t^+ B_s,
+
+which, for ``A_t = F_A A_s`` and ``B_t = F_B B_s``, is the paper's
+``u_t = (F_B B_s)^+ ((I - F_A) A_s x + B_s u_s)``. The pseudo-inverses are computed in
+float64 (``jax.enable_x64`` inside the call). What the target cannot match is
+:func:`mismatch`, ``||(I - B_t B_t^+)((A_s - A_t) x + B_s u_s)||``: zero whenever
+``B_t`` has full row rank in the directions the source moves.
+"""
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxtransfer import _checks
+from jaxtransfer._linalg import matvec
+
+
+@struct.dataclass
+class Transform:
+    """``u_t = S x + M u_s``. Attributes: ``S: (m, n)``, ``M: (m, m)``."""
+
+    S: jax.Array
+    M: jax.Array
+
+
+def pinv(M: jax.Array) -> jax.Array:
+    """Moore-Penrose pseudo-inverse of ``M: (..., p, q)``, computed in float64."""
+    with jax.enable_x64(True):
+        return jnp.linalg.pinv(jnp.asarray(M, jnp.float64)).astype(jnp.result_type(M))
+
+
+def _transform_core(A_s, B_s, A_t, B_t):
+    dtype = jnp.result_type(A_s, B_s, A_t, B_t)
+    with jax.enable_x64(True):
+        A_s, B_s, A_t, B_t = (jnp.asarray(v, jnp.float64) for v in (A_s, B_s, A_t, B_t))
+        B_t_pinv = jnp.linalg.pinv(B_t)
+        S = B_t_pinv @ (A_s - A_t)
+        M = B_t_pinv @ B_s
+        return S.astype(dtype), M.astype(dtype)
+
+
+_transform_batched = jnp.vectorize(
+    _transform_core, signature="(n,n),(n,m),(n,n),(n,m)->(m,n),(m,m)"
+)
+
+
+def transform_matrices(A_s, B_s, A_t, B_t) -> Transform:
+    """``Transform(S, M)`` with ``S = B_t^+ (A_s - A_t)`` and ``M = B_t^+ B_s``.
+
+    Args:
+        A_s, A_t: ``(..., n, n)`` source and target state matrices.
+        B_s, B_t: ``(..., n, m)`` source and target input matrices.
+
+    Returns:
+        ``Transform`` with ``S: (..., m, n)``, ``M: (..., m, m)``, in the inputs' dtype.
+
+    Examples:
+        >>> t = transform_matrices([[-0.1]], [[1.0]], [[-0.05]], [[-0.5]])
+        >>> round(float(t.S[0, 0]), 4), round(float(t.M[0, 0]), 4)
+        (0.1, -2.0)
+    """
+    A_s = _checks.array("A_s", A_s, min_ndim=2)
+    B_s = _checks.array("B_s", B_s, min_ndim=2)
+    A_t = _checks.array("A_t", A_t, min_ndim=2)
+    B_t = _checks.array("B_t", B_t, min_ndim=2)
+    n, m = A_s.shape[-1], B_s.shape[-1]
+    _checks.trailing_shape("A_s", A_s, (n, n))
+    _checks.trailing_shape("A_t", A_t, (n, n))
+    _checks.trailing_shape("B_s", B_s, (n, m))
+    _checks.trailing_shape("B_t", B_t, (n, m))
+    S, M = _transform_batched(A_s, B_s, A_t, B_t)
+    return Transform(S=S, M=M)
+
+
+def transform_from_fault(A_s, B_s, F_A, F_B) -> Transform:
+    """:func:`transform_matrices` with ``A_t = F_A A_s`` and ``B_t = F_B B_s``.
+
+    Args:
+        A_s: ``(..., n, n)``. B_s: ``(..., n, m)``. F_A, F_B: ``(..., n, n)``.
+    """
+    F_A = _checks.array("F_A", F_A, min_ndim=2)
+    F_B = _checks.array("F_B", F_B, min_ndim=2)
+    A_s = _checks.array("A_s", A_s, min_ndim=2)
+    B_s = _checks.array("B_s", B_s, min_ndim=2)
+    n = A_s.shape[-1]
+    _checks.trailing_shape("F_A", F_A, (n, n))
+    _checks.trailing_shape("F_B", F_B, (n, n))
+    return transform_matrices(A_s, B_s, jnp.matmul(F_A, A_s), jnp.matmul(F_B, B_s))
+
+
+def apply(transform: Transform, x: jax.Array, u_s: jax.Array) -> jax.Array:
+    """``u_t = S x + M u_s`` for ``x: (n,)``, ``u_s: (m,)`` -> ``(m,)``."""
+    return matvec(transform.S, x) + matvec(transform.M, u_s)
+
+
+def make_transformed_policy(source_policy: Callable[[Any, jax.Array], jax.Array]):
+    """Wrap ``source_policy(params, x) -> u_s`` into ``policy((params, transform), x)``.
+
+    The returned policy computes ``u_t = S x + M source_policy(params, x)``; its params
+    are the pair ``(source_params, Transform)``, so a batch of transforms (one per fault)
+    is one ``vmap`` of the same function.
+    """
+
+    def transformed_policy(policy_params, x):
+        source_params, transform = policy_params
+        return apply(transform, x, source_policy(source_params, x))
+
+    return transformed_policy
+
+
+def mismatch(A_s, B_s, A_t, B_t, x: jax.Array, u_s: jax.Array) -> jax.Array:
+    """``||(I - B_t B_t^+)((A_s - A_t) x + B_s u_s)||``: the state change the target
+    cannot reproduce with ``u_t = S x + M u_s``. Scalar for ``x: (n,)``, ``u_s: (m,)``."""
+    B_t_pinv = pinv(B_t)
+    wanted = matvec(A_s - A_t, x) + matvec(B_s, u_s)
+    achieved = matvec(B_t, matvec(B_t_pinv, wanted))
+    return jnp.linalg.norm(wanted - achieved)
