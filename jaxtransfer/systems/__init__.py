@@ -11,7 +11,6 @@ Presets:
 
 import numpy as np
 
-from jaxtransfer.env import Env
 from jaxtransfer.systems import cartpole, pendulum, spring_mass, temperature
 from jaxtransfer.systems.base import Fault, System, linearize, no_fault, vector_field
 
@@ -34,10 +33,10 @@ _TASKS = {
     "cartpole": (500, (-0.05,) * 4, (0.05,) * 4, "alive", ((0, 0.2095), (2, 2.4))),
 }
 
-_CACHE: dict[tuple[str, str], Env] = {}
+_CACHE: dict = {}
 
 
-def make(name: str, preset: str = "paper") -> Env:
+def make(name: str, preset: str = "paper"):
     """The :class:`~jaxtransfer.env.Env` of system ``name`` under ``preset``.
 
     The same ``(name, preset)`` returns the same object, so jitted functions that take
@@ -50,6 +49,8 @@ def make(name: str, preset: str = "paper") -> Env:
         raise ValueError(f"unknown system {name!r}; choose one of {NAMES}")
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {PRESETS}")
+    from jaxtransfer.env import Env  # env.py imports systems.base: import at call time
+
     if (name, preset) not in _CACHE:
         length, low, high, reward, bounds = _TASKS[name]
         paper = preset == "paper"
