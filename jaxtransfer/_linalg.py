@@ -18,3 +18,12 @@ def matvec(M: jax.Array, v: jax.Array) -> jax.Array:
 def matmul(A: jax.Array, B: jax.Array) -> jax.Array:
     """``A @ B`` for ``A: (..., p, q)``, ``B: (..., q, r)`` -> ``(..., p, r)``."""
     return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
+
+
+def broadcast_batch(*arrays: jax.Array) -> list[jax.Array]:
+    """Broadcast the leading (batch) axes of matrices ``(..., p, q)`` to a common shape.
+
+    Explicit, so that batched solvers work under ``jax_numpy_rank_promotion="raise"``.
+    """
+    batch = jnp.broadcast_shapes(*(a.shape[:-2] for a in arrays))
+    return [jnp.broadcast_to(a, batch + a.shape[-2:]) for a in arrays]

@@ -59,6 +59,7 @@ def _fit_core(x, u, x_next, mask, dt):
         )
 
 
+_fit_jit = jax.jit(_fit_core)
 fit_linear_batched = jax.jit(jax.vmap(_fit_core, in_axes=(0, 0, 0, 0, None)))
 """``fit_linear`` over a leading batch axis (e.g. faults), without boundary checks:
 ``x: (N, T, n)``, ``u: (N, T, m)``, ``x_next: (N, T, n)``, ``mask: (N, T)``, ``dt``.
@@ -120,7 +121,7 @@ def fit_linear(x, u, x_next, dt: float, mask=None):
                 f"identification data is rank-deficient: [x, u] has rank {rank} < "
                 f"n + m = {n + m}{hint}; (A, B) is not determined"
             )
-    return _fit_core(x, u, x_next, mask, dt)
+    return _fit_jit(x, u, x_next, mask, dt)
 
 
 def estimate_fault(A_s, B_s, A_t, B_t) -> Fault:

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxtransfer import _checks
-from jaxtransfer._linalg import matvec
+from jaxtransfer._linalg import broadcast_batch, matvec
 
 
 @struct.dataclass
@@ -47,8 +47,8 @@ def _transform_core(A_s, B_s, A_t, B_t):
         return S.astype(dtype), M.astype(dtype)
 
 
-_transform_batched = jnp.vectorize(
-    _transform_core, signature="(n,n),(n,m),(n,n),(n,m)->(m,n),(m,m)"
+_transform_batched = jax.jit(
+    jnp.vectorize(_transform_core, signature="(n,n),(n,m),(n,n),(n,m)->(m,n),(m,m)")
 )
 
 
@@ -76,7 +76,7 @@ def transform_matrices(A_s, B_s, A_t, B_t) -> Transform:
     _checks.trailing_shape("A_t", A_t, (n, n))
     _checks.trailing_shape("B_s", B_s, (n, m))
     _checks.trailing_shape("B_t", B_t, (n, m))
-    S, M = _transform_batched(A_s, B_s, A_t, B_t)
+    S, M = _transform_batched(*broadcast_batch(*(jnp.asarray(v) for v in (A_s, B_s, A_t, B_t))))
     return Transform(S=S, M=M)
 
 
@@ -93,7 +93,9 @@ def transform_from_fault(A_s, B_s, F_A, F_B) -> Transform:
     n = A_s.shape[-1]
     _checks.trailing_shape("F_A", F_A, (n, n))
     _checks.trailing_shape("F_B", F_B, (n, n))
-    return transform_matrices(A_s, B_s, jnp.matmul(F_A, A_s), jnp.matmul(F_B, B_s))
+    F_A, A_s = broadcast_batch(jnp.asarray(F_A), jnp.asarray(A_s))
+    F_B, B_s = broadcast_batch(jnp.asarray(F_B), jnp.asarray(B_s))
+    return transform_matrices(A_s, B_s, F_A @ A_s, F_B @ B_s)
 
 
 def apply(transform: Transform, x: jax.Array, u_s: jax.Array) -> jax.Array:

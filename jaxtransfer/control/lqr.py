@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtransfer import _checks
-from jaxtransfer._linalg import matvec
+from jaxtransfer._linalg import broadcast_batch, matvec
 
 SIGN_ITERATIONS = 60
 """Newton iterations of the matrix sign function (determinant-scaled; ~15 suffice)."""
@@ -74,8 +74,8 @@ def _dlqr_core(A, B, Q, R):
 
 
 _SIGNATURE = "(n,n),(n,m),(n,n),(m,m)->(m,n),(n,n),(n)"
-_lqr_batched = jnp.vectorize(_lqr_core, signature=_SIGNATURE)
-_dlqr_batched = jnp.vectorize(_dlqr_core, signature=_SIGNATURE)
+_lqr_batched = jax.jit(jnp.vectorize(_lqr_core, signature=_SIGNATURE))
+_dlqr_batched = jax.jit(jnp.vectorize(_dlqr_core, signature=_SIGNATURE))
 
 
 def _stabilizable(A: np.ndarray, B: np.ndarray, discrete: bool) -> bool:
@@ -119,7 +119,7 @@ def _solve(core, A, B, Q, R, discrete):
     dtype = jnp.result_type(A, B)
     complex_dtype = jnp.complex128 if dtype == jnp.float64 else jnp.complex64
     with jax.enable_x64(True):
-        K, X, E = core(*(jnp.asarray(v, jnp.float64) for v in (A, B, Q, R)))
+        K, X, E = core(*broadcast_batch(*(jnp.asarray(v, jnp.float64) for v in (A, B, Q, R))))
         return K.astype(dtype), X.astype(dtype), E.astype(complex_dtype)
 
 

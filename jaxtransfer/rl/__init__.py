@@ -1,0 +1,35 @@
+"""Reinforcement learning: PPO on SB3 defaults and transformed Gaussian policies."""
+
+from jaxtransfer.rl.policies import (
+    PolicyParams,
+    gaussian_entropy,
+    gaussian_log_prob,
+    make_networks,
+)
+from jaxtransfer.rl.ppo import (
+    SB3_BUDGETS,
+    PPOConfig,
+    TrainMetrics,
+    TrainResult,
+    compute_gae,
+    config_networks,
+    make_train,
+    ppo_loss,
+    sb3_config,
+)
+
+__all__ = [
+    "SB3_BUDGETS",
+    "PPOConfig",
+    "PolicyParams",
+    "TrainMetrics",
+    "TrainResult",
+    "compute_gae",
+    "config_networks",
+    "gaussian_entropy",
+    "gaussian_log_prob",
+    "make_networks",
+    "make_train",
+    "ppo_loss",
+    "sb3_config",
+]

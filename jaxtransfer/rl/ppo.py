@@ -1,0 +1,588 @@
+r"""Minimal PPO in the PureJaxRL shape, on Stable-Baselines3 1.6/1.7 defaults.
+
+``make_train(config)`` returns ``train(key, fault, init_params)``, one pure function
+jitted whole: an outer ``lax.scan`` over updates, each collecting ``n_steps``
+transitions from ONE environment (episodes span rollouts, with auto-reset) and then
+running ``n_epochs`` passes of shuffled minibatches. As SB3 ran it for the authors:
+actions are sampled from the Gaussian and clipped to ``[-1, 1]`` for the environment
+(the log-probability is that of the unclipped sample); advantages are GAE(lambda)
+normalised per minibatch; the loss is
+
+.. math::  L = -\mathrm{mean}\,\min(\rho A, \mathrm{clip}(\rho, 1 \pm \epsilon) A)
+           + c_v\,\mathrm{mean}(R - V)^2 - c_e\,\mathrm{mean}\,H,
+
+with no value clipping; gradients are clipped to global norm ``max_grad_norm`` and
+applied by Adam (``eps = 1e-5``, constant learning rate).
+
+Episode ends: in the ``paper`` preset the authors' environments had no ``TimeLimit``
+wrapper, so SB3 treated the fixed-length end as terminal (no bootstrap); in the
+``clean`` preset it is a truncation that bootstraps from the value of the true final
+state. Cart-pole failures are terminal in both.
+"""
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxtransfer.env import Env, EnvState, reset, step
+from jaxtransfer.rl.policies import (
+    Networks,
+    PolicyParams,
+    gaussian_entropy,
+    gaussian_log_prob,
+    make_networks,
+)
+from jaxtransfer.systems import NAMES, PRESETS, make
+from jaxtransfer.systems.base import Fault
+from jaxtransfer.transform import Transform
+
+EPISODE_WINDOW = 100
+"""Finished episodes averaged into ``ep_rew_mean`` (SB3's ``ep_info_buffer`` length)."""
+
+SB3_BUDGETS = {
+    "temperature": dict(
+        total_timesteps=200_000,
+        learning_rate=5e-3,
+        n_steps=4000,
+        batch_size=200,
+        n_epochs=10,
+        gamma=0.0,
+    ),
+    "spring_mass": dict(
+        total_timesteps=100_000,
+        learning_rate=2e-3,
+        n_steps=2048,
+        batch_size=64,
+        n_epochs=10,
+        gamma=0.0,
+    ),
+    "pendulum": dict(
+        total_timesteps=200_000,
+        learning_rate=1e-3,
+        n_steps=2048,
+        batch_size=128,
+        n_epochs=10,
+        gamma=0.99,
+    ),
+    "cartpole": dict(
+        total_timesteps=400_000,
+        learning_rate=2e-3,
+        n_steps=2048,
+        batch_size=64,
+        n_epochs=10,
+        gamma=0.99,
+    ),
+}
+"""The authors' per-system ``learn_kwargs`` (ACC and CoDiT notebooks, all ``seed=0``);
+each fine-tune reuses the source budget."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO settings; every field is static (a size or a constant of the compiled code).
+
+    The defaults are SB3 1.6/1.7's; :func:`sb3_config` fills in the authors' budgets.
+    """
+
+    system: str
+    """Registry name of the system, one of ``jaxtransfer.systems.NAMES``."""
+    preset: str = "paper"
+    """``"paper"`` or ``"clean"``: the environment preset (and the episode-end rule)."""
+    total_timesteps: int = 200_000
+    """Environment steps to train for, rounded up to whole rollouts (as SB3 does)."""
+    learning_rate: float = 3e-4
+    """Constant Adam step size."""
+    n_steps: int = 2048
+    """Transitions per rollout, between updates (one environment)."""
+    batch_size: int = 64
+    """Minibatch size; must divide ``n_steps``."""
+    n_epochs: int = 10
+    """Passes over each rollout, reshuffled every pass."""
+    gamma: float = 0.99
+    """Discount factor; 0 makes PPO a contextual bandit."""
+    gae_lambda: float = 0.95
+    """GAE(lambda) trace parameter."""
+    clip_range: float = 0.2
+    """PPO ratio clip ``epsilon``."""
+    ent_coef: float = 0.0
+    """Entropy bonus coefficient ``c_e``."""
+    vf_coef: float = 0.5
+    """Value-loss coefficient ``c_v`` (on SB3's ``mean((R - V)^2)``, no 1/2)."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
+    adam_eps: float = 1e-5
+    """Adam epsilon (SB3's; torch's default would be 1e-8)."""
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    """Widths of the hidden layers of both the actor and the critic."""
+    log_std_init: float = 0.0
+    """Initial log standard deviation of the Gaussian (fresh policies only)."""
+    learn_transform: bool = False
+    """Train ``S, M`` with the networks (``pi_t^+``); frozen otherwise (``pi_s``,
+    ``pi_s*``, ``pi_t^-``)."""
+    bootstrap_time_limit: bool | None = None
+    """Whether the fixed-length episode end bootstraps (truncation) or not (terminal);
+    ``None``: by preset, ``False`` for ``paper`` (the authors' SB3 runs), ``True`` for
+    ``clean``."""
+
+    def __post_init__(self):
+        if self.system not in NAMES:
+            raise ValueError(f"system must be one of {NAMES}, got {self.system!r}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}")
+        for name in ("total_timesteps", "n_steps", "batch_size", "n_epochs"):
+            value = getattr(self, name)
+            if not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.batch_size < 2:
+            raise ValueError(
+                f"batch_size must be >= 2 (advantages are normalised per minibatch), "
+                f"got {self.batch_size}"
+            )
+        if self.n_steps % self.batch_size:
+            raise ValueError(
+                f"n_steps ({self.n_steps}) must be a multiple of batch_size "
+                f"({self.batch_size})"
+            )
+        for name in ("gamma", "gae_lambda"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+        for name in ("learning_rate", "clip_range", "max_grad_norm", "adam_eps"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        for name in ("ent_coef", "vf_coef"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a non-negative number, got {value!r}")
+        if not math.isfinite(self.log_std_init):
+            raise ValueError(f"log_std_init must be finite, got {self.log_std_init!r}")
+        sizes = tuple(self.hidden_sizes)
+        if not sizes or any(not isinstance(s, int | np.integer) or s < 1 for s in sizes):
+            raise ValueError(
+                f"hidden_sizes must be a non-empty tuple of positive integers, got "
+                f"{self.hidden_sizes!r}"
+            )
+        object.__setattr__(self, "hidden_sizes", sizes)
+
+    @property
+    def env(self) -> Env:
+        """The environment ``make(system, preset)``."""
+        return make(self.system, self.preset)
+
+    @property
+    def num_updates(self) -> int:
+        """Rollouts (and updates): ``ceil(total_timesteps / n_steps)``."""
+        return -(-self.total_timesteps // self.n_steps)
+
+    @property
+    def num_minibatches(self) -> int:
+        """Minibatches per epoch: ``n_steps // batch_size``."""
+        return self.n_steps // self.batch_size
+
+    @property
+    def timesteps(self) -> np.ndarray:
+        """``(num_updates,)`` environment steps at which each metric is logged."""
+        return self.n_steps * np.arange(1, self.num_updates + 1)
+
+    @property
+    def time_limit_bootstraps(self) -> bool:
+        """:attr:`bootstrap_time_limit` resolved by preset."""
+        if self.bootstrap_time_limit is None:
+            return self.preset == "clean"
+        return self.bootstrap_time_limit
+
+
+def sb3_config(
+    system: str, preset: str = "paper", *, budget_scale: float = 1.0, **overrides
+) -> PPOConfig:
+    """:class:`PPOConfig` with the authors' budget for ``system`` (:data:`SB3_BUDGETS`).
+
+    Args:
+        system: registry name. preset: ``"paper"`` or ``"clean"``.
+        budget_scale: multiplies ``total_timesteps`` (at least one rollout is kept);
+            rollout and minibatch sizes are unchanged.
+        **overrides: any other :class:`PPOConfig` field.
+
+    Raises:
+        ValueError: for an unknown system or a non-positive ``budget_scale``.
+    """
+    if system not in SB3_BUDGETS:
+        raise ValueError(f"system must be one of {tuple(SB3_BUDGETS)}, got {system!r}")
+    if not (math.isfinite(budget_scale) and budget_scale > 0):
+        raise ValueError(f"budget_scale must be a positive number, got {budget_scale!r}")
+    budget = dict(SB3_BUDGETS[system])
+    budget["total_timesteps"] = max(1, round(budget["total_timesteps"] * budget_scale))
+    return PPOConfig(system=system, preset=preset, **{**budget, **overrides})
+
+
+def config_networks(config: PPOConfig) -> Networks:
+    """The :class:`~jaxtransfer.rl.policies.Networks` that ``config`` trains."""
+    system = config.env.system
+    return make_networks(
+        system.state_dim, system.action_dim, config.hidden_sizes, config.log_std_init
+    )
+
+
+class Transition(NamedTuple):
+    """A rollout of ``T = n_steps`` transitions.
+
+    Attributes:
+        obs: ``(T, n)`` state before the step.
+        action: ``(T, m)`` the unclipped Gaussian sample.
+        log_prob: ``(T,)`` its log-probability under the rollout policy.
+        reward: ``(T,)``.
+        next_obs: ``(T, n)`` the true successor state (before any reset).
+        termination: ``(T,)`` float, 1 where the episode ended without bootstrap.
+        truncation: ``(T,)`` float, 1 where it was cut by the time limit and
+            bootstraps.
+    """
+
+    obs: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    termination: jax.Array
+    truncation: jax.Array
+
+
+class LossInfo(NamedTuple):
+    """SB3's logged loss terms (scalars)."""
+
+    policy_loss: jax.Array
+    value_loss: jax.Array
+    entropy_loss: jax.Array
+    approx_kl: jax.Array
+    clip_fraction: jax.Array
+
+
+class EpisodeStats(NamedTuple):
+    """SB3 ``Monitor`` bookkeeping.
+
+    Attributes:
+        returns: ``(EPISODE_WINDOW,)`` ring buffer of finished episodes' returns.
+        count: episodes finished so far (int32).
+        current: undiscounted return of the running episode so far.
+    """
+
+    returns: jax.Array
+    count: jax.Array
+    current: jax.Array
+
+
+class RunnerState(NamedTuple):
+    """Carry of the update loop."""
+
+    params: PolicyParams
+    opt_state: optax.OptState
+    env_state: EnvState
+    episode_step: jax.Array
+    stats: EpisodeStats
+    key: jax.Array
+
+
+class TrainMetrics(NamedTuple):
+    """Per-update logs, each ``(num_updates,)``.
+
+    Attributes:
+        ep_rew_mean: mean return of the last (up to) 100 finished episodes after the
+            rollout, as SB3 logs ``rollout/ep_rew_mean``; NaN before the first ends.
+        episodes: finished episodes so far.
+        policy_loss, value_loss, entropy_loss, approx_kl, clip_fraction: means over
+            all minibatches of the update.
+    """
+
+    ep_rew_mean: jax.Array
+    episodes: jax.Array
+    policy_loss: jax.Array
+    value_loss: jax.Array
+    entropy_loss: jax.Array
+    approx_kl: jax.Array
+    clip_fraction: jax.Array
+
+
+class TrainResult(NamedTuple):
+    """Attributes: ``params``, the trained :class:`PolicyParams`; ``metrics``."""
+
+    params: PolicyParams
+    metrics: TrainMetrics
+
+
+def compute_gae(
+    truncation: jax.Array,
+    termination: jax.Array,
+    rewards: jax.Array,
+    values: jax.Array,
+    next_values: jax.Array,
+    *,
+    discount: float,
+    lambda_: float,
+) -> tuple[jax.Array, jax.Array]:
+    r"""Generalised advantage estimates over a rollout that may span episodes.
+
+    .. math::  \delta_t = r_t + \gamma (1 - \mathrm{term}_t) V(x'_t) - V(x_t), \quad
+               A_t = \delta_t + \gamma \lambda (1 - \mathrm{term}_t)(1 - \mathrm{trunc}_t)
+               A_{t+1},
+
+    with ``A_T = 0``: a truncated step still bootstraps from ``V(x'_t)``, the value of
+    its true successor, but neither end carries the trace across episodes.
+
+    Args:
+        truncation: ``(T, ...)`` float, 1 where the episode was cut after step t.
+        termination: ``(T, ...)`` float, 1 where it ended for good after step t.
+        rewards: ``(T, ...)``. values: ``(T, ...)``, ``V(x_t)``.
+        next_values: ``(T, ...)``, ``V(x'_t)`` of the successor state before reset.
+        discount: ``gamma``. lambda_: the GAE ``lambda``.
+
+    Returns:
+        ``(advantages, returns)``, both ``(T, ...)``, with ``returns = advantages +
+        values`` (the value targets).
+    """
+    not_terminal = 1.0 - termination
+    deltas = rewards + discount * not_terminal * next_values - values
+    carry_on = discount * lambda_ * not_terminal * (1.0 - truncation)
+
+    def backward(advantage, inputs):
+        delta, factor = inputs
+        advantage = delta + factor * advantage
+        return advantage, advantage
+
+    _, advantages = jax.lax.scan(
+        backward, jnp.zeros_like(deltas[0]), (deltas, carry_on), reverse=True
+    )
+    return advantages, advantages + values
+
+
+def ppo_loss(
+    log_prob: jax.Array,
+    old_log_prob: jax.Array,
+    advantages: jax.Array,
+    values: jax.Array,
+    returns: jax.Array,
+    entropy: jax.Array,
+    *,
+    clip_range: float,
+    vf_coef: float,
+    ent_coef: float,
+) -> tuple[jax.Array, LossInfo]:
+    """SB3's PPO loss on one minibatch of ``B >= 2`` samples.
+
+    Advantages are normalised here, ``(A - mean) / (std + 1e-8)`` with torch's
+    unbiased ``std``; the value loss is ``mean((returns - values)^2)`` (unclipped).
+
+    Args:
+        log_prob: ``(B,)`` under the current policy. old_log_prob: ``(B,)`` under the
+            rollout policy. advantages: ``(B,)``. values: ``(B,)`` current ``V(x)``.
+        returns: ``(B,)`` value targets. entropy: ``(B,)`` or scalar.
+        clip_range: ``epsilon``. vf_coef: ``c_v``. ent_coef: ``c_e``.
+
+    Returns:
+        ``(loss, LossInfo)``.
+    """
+    advantages = (advantages - advantages.mean()) / (advantages.std(ddof=1) + 1e-8)
+    log_ratio = log_prob - old_log_prob
+    ratio = jnp.exp(log_ratio)
+    clipped = jnp.clip(ratio, 1.0 - clip_range, 1.0 + clip_range)
+    policy_loss = -jnp.minimum(advantages * ratio, advantages * clipped).mean()
+    value_loss = jnp.mean((returns - values) ** 2)
+    entropy_loss = -jnp.mean(entropy)
+    loss = policy_loss + ent_coef * entropy_loss + vf_coef * value_loss
+    info = LossInfo(
+        policy_loss=policy_loss,
+        value_loss=value_loss,
+        entropy_loss=entropy_loss,
+        approx_kl=jnp.mean((ratio - 1.0) - log_ratio),
+        clip_fraction=jnp.mean((jnp.abs(ratio - 1.0) > clip_range).astype(ratio.dtype)),
+    )
+    return loss, info
+
+
+def make_optimizer(config: PPOConfig) -> optax.GradientTransformation:
+    """Global-norm clip then Adam; ``S, M`` get zero updates unless ``learn_transform``.
+
+    The frozen leaves are left out of the clipping norm, as they are not parameters of
+    the authors' ``pi_t^-``.
+    """
+    tx = optax.chain(
+        optax.clip_by_global_norm(config.max_grad_norm),
+        optax.adam(config.learning_rate, eps=config.adam_eps),
+    )
+    if config.learn_transform:
+        return tx
+
+    def labels(params: PolicyParams) -> PolicyParams:
+        train = lambda tree: jax.tree.map(lambda _: "train", tree)
+        return PolicyParams(
+            actor=train(params.actor),
+            critic=train(params.critic),
+            log_std="train",
+            transform=Transform(S="frozen", M="frozen"),
+        )
+
+    return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+
+
+def _uniform_state(env: Env, key: jax.Array) -> jax.Array:
+    low = jnp.asarray(env.x0_low, jnp.float32)
+    high = jnp.asarray(env.x0_high, jnp.float32)
+    return jax.random.uniform(key, low.shape, jnp.float32, minval=low, maxval=high)
+
+
+def make_train(
+    config: PPOConfig,
+) -> Callable[[jax.Array, Fault, PolicyParams], TrainResult]:
+    """``train(key, fault, init_params) -> TrainResult``, jitted whole.
+
+    ``train`` runs :attr:`PPOConfig.num_updates` rollout-and-update rounds on the
+    system under ``fault`` (``Fault(F_A: (n, n), F_B: (n, n))``), from ``init_params``
+    (a fresh :class:`PolicyParams` or one to fine-tune) with a fresh Adam state.
+    Training episodes start from ``U(x0_low, x0_high)`` drawn from ``key``. Everything
+    but ``config`` is an argument, so ``jax.vmap(train, in_axes=(0, None, 0))`` runs
+    seeds (and ``in_axes=(None, 0, None)`` faults) in one program.
+    """
+    env = config.env
+    params_env = env.system.nominal_params
+    networks = config_networks(config)
+    tx = make_optimizer(config)
+    bootstraps = config.time_limit_bootstraps
+    n_steps, batch_size = config.n_steps, config.batch_size
+
+    def minibatch_loss(params: PolicyParams, batch):
+        obs, action, old_log_prob, advantages, returns = batch
+        log_prob = gaussian_log_prob(networks.mean(params, obs), params.log_std, action)
+        return ppo_loss(
+            log_prob,
+            old_log_prob,
+            advantages,
+            networks.value(params, obs),
+            returns,
+            gaussian_entropy(params.log_std),
+            clip_range=config.clip_range,
+            vf_coef=config.vf_coef,
+            ent_coef=config.ent_coef,
+        )
+
+    def train(key: jax.Array, fault: Fault, init_params: PolicyParams) -> TrainResult:
+        def env_step(carry, _):
+            params, env_state, episode_step, stats, key = carry
+            key, key_action, key_reset = jax.random.split(key, 3)
+            obs = env_state.x
+            mean = networks.mean(params, obs)
+            noise = jax.random.normal(key_action, mean.shape, mean.dtype)
+            action = mean + jnp.exp(params.log_std) * noise
+            u = jnp.clip(action, -env.action_limit, env.action_limit)
+            next_state, reward, failed = step(env, params_env, fault, env_state, u)
+            episode_step = episode_step + 1
+            time_up = episode_step >= env.episode_length
+            done = failed | time_up
+            if bootstraps:
+                termination, truncation = failed, time_up & ~failed
+            else:
+                termination, truncation = done, jnp.zeros_like(done)
+            episode_return = stats.current + reward
+            slot = stats.count % EPISODE_WINDOW
+            stats = EpisodeStats(
+                returns=stats.returns.at[slot].set(
+                    jnp.where(done, episode_return, stats.returns[slot])
+                ),
+                count=stats.count + done.astype(jnp.int32),
+                current=jnp.where(done, 0.0, episode_return),
+            )
+            fresh = reset(env, _uniform_state(env, key_reset))
+            env_state = jax.tree.map(
+                lambda a, b: jnp.where(done, a, b), fresh, next_state
+            )
+            episode_step = jnp.where(done, 0, episode_step)
+            transition = Transition(
+                obs=obs,
+                action=action,
+                log_prob=gaussian_log_prob(mean, params.log_std, action),
+                reward=reward,
+                next_obs=next_state.x,
+                termination=termination.astype(jnp.float32),
+                truncation=truncation.astype(jnp.float32),
+            )
+            return (params, env_state, episode_step, stats, key), transition
+
+        def sgd_step(carry, batch):
+            params, opt_state = carry
+            grad_fn = jax.value_and_grad(minibatch_loss, has_aux=True)
+            (_, info), grads = grad_fn(params, batch)
+            updates, opt_state = tx.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), info
+
+        def update(runner: RunnerState, _):
+            key, key_rollout, key_epochs = jax.random.split(runner.key, 3)
+            carry = (
+                runner.params,
+                runner.env_state,
+                runner.episode_step,
+                runner.stats,
+                key_rollout,
+            )
+            (_, env_state, episode_step, stats, _), traj = jax.lax.scan(
+                env_step, carry, length=n_steps
+            )
+            params = runner.params
+            advantages, returns = compute_gae(
+                traj.truncation,
+                traj.termination,
+                traj.reward,
+                networks.value(params, traj.obs),
+                networks.value(params, traj.next_obs),
+                discount=config.gamma,
+                lambda_=config.gae_lambda,
+            )
+            batch = (traj.obs, traj.action, traj.log_prob, advantages, returns)
+
+            def epoch(carry, key_perm):
+                order = jax.random.permutation(key_perm, n_steps)
+                minibatches = jax.tree.map(
+                    lambda a: a[order].reshape(-1, batch_size, *a.shape[1:]), batch
+                )
+                return jax.lax.scan(sgd_step, carry, minibatches)
+
+            (params, opt_state), infos = jax.lax.scan(
+                epoch,
+                (params, runner.opt_state),
+                jax.random.split(key_epochs, config.n_epochs),
+            )
+            filled = jnp.arange(EPISODE_WINDOW) < stats.count
+            window = jnp.maximum(jnp.minimum(stats.count, EPISODE_WINDOW), 1)
+            ep_rew_mean = jnp.where(
+                stats.count > 0,
+                jnp.sum(jnp.where(filled, stats.returns, 0.0)) / window,
+                jnp.nan,
+            )
+            metrics = TrainMetrics(
+                ep_rew_mean=ep_rew_mean,
+                episodes=stats.count,
+                **{name: jnp.mean(value) for name, value in infos._asdict().items()},
+            )
+            runner = RunnerState(params, opt_state, env_state, episode_step, stats, key)
+            return runner, metrics
+
+        key_start, key_loop = jax.random.split(key)
+        runner = RunnerState(
+            params=init_params,
+            opt_state=tx.init(init_params),
+            env_state=reset(env, _uniform_state(env, key_start)),
+            episode_step=jnp.zeros((), jnp.int32),
+            stats=EpisodeStats(
+                returns=jnp.zeros((EPISODE_WINDOW,), jnp.float32),
+                count=jnp.zeros((), jnp.int32),
+                current=jnp.zeros((), jnp.float32),
+            ),
+            key=key_loop,
+        )
+        runner, metrics = jax.lax.scan(update, runner, length=config.num_updates)
+        return TrainResult(params=runner.params, metrics=metrics)
+
+    return jax.jit(train)

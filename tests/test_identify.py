@@ -1,0 +1,110 @@
+"""Least-squares identification: exact recovery on noise-free linear data, masks, errors."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxtransfer.env import initial_states
+from jaxtransfer.identify import estimate_fault, fit_linear, fit_linear_batched
+from jaxtransfer.rollout import rollout
+from jaxtransfer.systems import linearize, make, no_fault
+
+
+def euler_data(A, B, T, dt, rng):
+    n, m = B.shape
+    x = rng.normal(size=(T, n))
+    u = rng.uniform(-1, 1, size=(T, m))
+    return x, u, x + dt * (x @ A.T + u @ B.T)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(1, 4), st.integers(1, 2), st.integers(0, 2**31 - 1))
+def test_recovers_A_B_exactly_from_noise_free_data(n, m, seed):
+    rng = np.random.default_rng(seed)
+    A, B = rng.normal(size=(n, n)), rng.normal(size=(n, m))
+    x, u, x_next = euler_data(A, B, 40, 0.1, rng)
+    A_hat, B_hat, info = fit_linear(x, u, x_next, dt=0.1)
+    np.testing.assert_allclose(A_hat, A, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(B_hat, B, rtol=1e-4, atol=1e-4)
+    assert int(info.rank) == n + m and float(info.residual) < 1e-6
+
+
+def test_mask_ignores_padded_rows():
+    rng = np.random.default_rng(0)
+    A, B = rng.normal(size=(2, 2)), rng.normal(size=(2, 1))
+    x, u, x_next = euler_data(A, B, 30, 0.01, rng)
+    x_next[20:] = 1e3  # garbage after "termination"
+    mask = np.arange(30) < 20
+    A_hat, B_hat, _ = fit_linear(x, u, x_next, dt=0.01, mask=mask)
+    np.testing.assert_allclose(A_hat, A, atol=1e-3)
+    np.testing.assert_allclose(B_hat, B, atol=1e-3)
+
+
+def test_clean_spring_trajectories_give_the_zero_order_hold_map():
+    """RK4 on a linear system is a linear one-step map, so LS recovers it exactly:
+    ``I + dt A_hat = expm(A dt)`` and ``dt B_hat = int_0^dt expm(A s) ds B``."""
+    env = make("spring_mass", "clean")
+    A, B = (np.asarray(M, np.float64) for M in linearize(env.system))
+    # Linear feedback alone makes [x; u] rank n; a nonlinear policy excites every column.
+    exciting = lambda params, x: jnp.sin(40.0 * x[:1]) * 0.9  # noqa: E731
+    traj = rollout(env, exciting, None, no_fault(2), initial_states(env, 1, seed=2)[0])
+    A_hat, B_hat, info = fit_linear(traj.x, traj.u, traj.x_next, env.dt)
+    assert int(info.rank) == 3
+    n = 2
+    augmented = np.zeros((n + 1, n + 1))
+    augmented[:n, :n], augmented[:n, n:] = A * env.dt, B * env.dt
+    zoh = scipy.linalg.expm(augmented)
+    np.testing.assert_allclose(np.eye(n) + env.dt * np.asarray(A_hat), zoh[:n, :n], atol=1e-4)
+    np.testing.assert_allclose(env.dt * np.asarray(B_hat), zoh[:n, n:], atol=1e-5)
+
+
+def test_batched_equals_single_and_reports_rank_deficiency():
+    rng = np.random.default_rng(3)
+    A, B = rng.normal(size=(2, 2)), rng.normal(size=(2, 1))
+    data = [euler_data(A, B, 25, 0.05, rng) for _ in range(3)]
+    x, u, x_next = (np.stack(d) for d in zip(*data, strict=True))
+    u[2] = 0.0  # no excitation in the third buffer
+    A_b, B_b, info = fit_linear_batched(x, u, x_next, np.ones((3, 25), bool), 0.05)
+    for i in range(2):
+        A_i, B_i, _ = fit_linear(x[i], u[i], x_next[i], 0.05)
+        np.testing.assert_allclose(A_b[i], A_i, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(B_b[i], B_i, rtol=1e-5, atol=1e-6)
+    assert list(np.asarray(info.rank)) == [3, 3, 2]
+    assert np.isinf(info.condition[2]) and np.all(np.isfinite(A_b[2]))
+
+
+def test_estimate_fault_recovers_fault():
+    rng = np.random.default_rng(4)
+    A_s, B_s = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    F_A, F_B = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    fault = estimate_fault(A_s, B_s, F_A @ A_s, F_B @ B_s)
+    np.testing.assert_allclose(fault.F_A, F_A, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(fault.F_B, F_B, rtol=1e-4, atol=1e-4)
+    # m < n: F_B is rank 1 but reproduces B_t exactly.
+    b_s, F = rng.normal(size=(3, 1)), rng.normal(size=(3, 3))
+    F_B_hat = estimate_fault(A_s, b_s, A_s, F @ b_s).F_B
+    np.testing.assert_allclose(np.asarray(F_B_hat) @ b_s, F @ b_s, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda x, u, y: (x, 0 * u, y), r"rank-deficient.*u is all zero"),
+        (lambda x, u, y: (x, u, np.where(y > 1, np.nan, y)), "x_next contains NaN"),
+        (lambda x, u, y: (x, u[:-1], y), "u must have"),
+        (lambda x, u, y: (x, u, y[:, :1]), "x_next must have shape"),
+        (lambda x, u, y: (x[:, 0], u, y), "x must be 2-D"),
+    ],
+)
+def test_bad_data_is_named(change, match):
+    rng = np.random.default_rng(5)
+    x, u, y = euler_data(rng.normal(size=(2, 2)), rng.normal(size=(2, 1)), 20, 0.1, rng)
+    with pytest.raises(ValueError, match=match):
+        fit_linear(*change(x, u, y), dt=0.1)
+    with pytest.raises(ValueError, match="dt must be a positive"):
+        fit_linear(x, u, y, dt=0.0)
+    with pytest.raises(ValueError, match="valid rows"):
+        fit_linear(x, u, y, dt=0.1, mask=np.arange(20) < 2)
