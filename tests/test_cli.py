@@ -1,0 +1,44 @@
+"""The command line: a tiny reproduction end to end, and one-line errors for bad options."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from jaxtransfer.cli import main
+
+
+def run_cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "jaxtransfer.cli", *args], capture_output=True, text=True
+    )
+
+
+def test_reproduce_lqr_one_system(tmp_path):
+    code = main(["reproduce", "--tables", "lqr", "--systems", "temperature", "--out", str(tmp_path)])
+    assert code == 0
+    result = json.loads((tmp_path / "lqr.json").read_text())
+    cells = result["systems"]["temperature"]
+    assert set(cells) == {"pi_s_on_Pt", "pi_lqr_on_Pt", "pi_t_on_Pt"}
+    assert len(cells["pi_t_on_Pt"]["returns"]) == 10
+    assert result["preset"] == "paper" and result["seed"] == 0
+    table = (tmp_path / "lqr.md").read_text()
+    assert "-51123.05" in table and "pi_lqr_on_Pt" in table
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["reproduce", "--systems", "cartpol"], "unknown system 'cartpol'"),
+        (["reproduce", "--tables", "lqrr"], "unknown table 'lqrr'"),
+        (["reproduce", "--preset", "exact"], "invalid choice: 'exact'"),
+        (["reproduce", "--seed", "x"], "invalid int value"),
+        (["sweep-everything"], "invalid choice"),
+    ],
+)
+def test_bad_options_fail_with_one_line(args, message):
+    proc = run_cli(*args)
+    assert proc.returncode == 2
+    last = proc.stderr.strip().splitlines()[-1]
+    assert message in last
