@@ -2,7 +2,9 @@
 
 import os
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small SciPy solves under contention
+os.environ.setdefault(
+    "OPENBLAS_NUM_THREADS", "1"
+)  # small SciPy solves under contention
 
 import jax  # noqa: E402
 

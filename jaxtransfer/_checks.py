@@ -43,7 +43,9 @@ def weight(name: str, value, size: int):
     if value.ndim == 0:
         value = value * np.eye(size, dtype=np.float32)
     if value.shape[-2:] != (size, size):
-        raise ValueError(f"{name} must be ({size}, {size}), got shape {tuple(value.shape)}")
+        raise ValueError(
+            f"{name} must be ({size}, {size}), got shape {tuple(value.shape)}"
+        )
     return value
 
 

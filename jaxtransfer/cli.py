@@ -55,7 +55,10 @@ def _parser() -> argparse.ArgumentParser:
         help="'paper': the authors' code settings (default); 'clean': textbook settings",
     )
     reproduce.add_argument(
-        "--seed", type=int, default=0, help="seed of the evaluation initial states (default 0)"
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the evaluation initial states (default 0)",
     )
     reproduce.add_argument(
         "--out",
@@ -74,7 +77,9 @@ def reproduce(args: argparse.Namespace, command: str) -> None:
     for name in args.tables:
         fn, paper, title = TABLES[name]
         start = time.perf_counter()
-        print(f"[{name}] {', '.join(args.systems)} ({args.preset} preset) ...", flush=True)
+        print(
+            f"[{name}] {', '.join(args.systems)} ({args.preset} preset) ...", flush=True
+        )
         result = fn(preset=args.preset, seed=args.seed, systems=args.systems)
         result.update(commit=git_commit(), command=command)
         result["wall_time_s"] = round(time.perf_counter() - start, 2)

@@ -44,6 +44,10 @@ class Env:
             ``|x[index]| > bound`` on the new state.
         R: ``(m, m)`` control weight used only to design LQR (not in the reward).
         action_limit: actions are clipped to ``[-action_limit, action_limit]``.
+        state_bound: every state component is clipped to ``[-state_bound,
+            state_bound]`` before the reward, so an unstable fault gives finite
+            (very negative) returns instead of inf/NaN; :func:`~jaxtransfer.rollout.
+            diverged` flags such episodes. Never reached in the paper's experiments.
         eval_episodes: episodes per evaluation.
     """
 
@@ -62,6 +66,7 @@ class Env:
         default_factory=lambda: np.full((1, 1), 1e-5, np.float32)
     )
     action_limit: float = 1.0
+    state_bound: float = 1e3
     eval_episodes: int = 10
 
     def __post_init__(self):
@@ -72,7 +77,9 @@ class Env:
             ("initial_state_source", INITIAL_STATE_SOURCES),
         ):
             if getattr(self, field) not in allowed:
-                raise ValueError(f"{field} must be one of {allowed}, got {getattr(self, field)!r}")
+                raise ValueError(
+                    f"{field} must be one of {allowed}, got {getattr(self, field)!r}"
+                )
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
 
@@ -139,7 +146,7 @@ def step(
         k4 = field(x + dt * k3)
         x_next = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         f_prev = state.f_prev
-    x_next = x_next.astype(x.dtype)
+    x_next = jnp.clip(x_next, -env.state_bound, env.state_bound).astype(x.dtype)
     if env.angle_wrap == "signed_mod_2pi":
         reward = _reward(env, x_next)
         x_next = _wrap_angle(env, x_next)

@@ -33,7 +33,7 @@ class FitDiagnostics(NamedTuple):
     residual: jax.Array
 
 
-def _fit_core(x, u, x_next, mask, dt):
+def fit_linear_core(x, u, x_next, mask, dt):
     """``(A, B, FitDiagnostics)`` for ``x: (T, n)``, ``u: (T, m)``; no checks, jit/vmap-safe."""
     n = x.shape[-1]
     dtype = jnp.result_type(x, u, x_next)
@@ -59,8 +59,8 @@ def _fit_core(x, u, x_next, mask, dt):
         )
 
 
-_fit_jit = jax.jit(_fit_core)
-fit_linear_batched = jax.jit(jax.vmap(_fit_core, in_axes=(0, 0, 0, 0, None)))
+_fit_jit = jax.jit(fit_linear_core)
+fit_linear_batched = jax.jit(jax.vmap(fit_linear_core, in_axes=(0, 0, 0, 0, None)))
 """``fit_linear`` over a leading batch axis (e.g. faults), without boundary checks:
 ``x: (N, T, n)``, ``u: (N, T, m)``, ``x_next: (N, T, n)``, ``mask: (N, T)``, ``dt``.
 Rank deficiency shows in ``diagnostics.rank`` instead of raising."""
@@ -99,7 +99,9 @@ def fit_linear(x, u, x_next, dt: float, mask=None):
     if u.shape[0] != T:
         raise ValueError(f"u must have {T} rows like x, got shape {tuple(u.shape)}")
     if x_next.shape != (T, n):
-        raise ValueError(f"x_next must have shape {(T, n)} like x, got {tuple(x_next.shape)}")
+        raise ValueError(
+            f"x_next must have shape {(T, n)} like x, got {tuple(x_next.shape)}"
+        )
     if not dt > 0 or not np.isfinite(dt):
         raise ValueError(f"dt must be a positive number, got {dt}")
     mask = np.ones(T, bool) if mask is None else _checks.array("mask", mask, ndim=1)

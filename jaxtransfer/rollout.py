@@ -6,7 +6,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxtransfer.env import Env, EnvState, reset, step
+from jaxtransfer.env import Env, reset, step
 from jaxtransfer.systems.base import Fault, Params
 
 PolicyParams = Any
@@ -67,6 +67,11 @@ def rollout(
     return Trajectory(x=x, u=u, x_next=x_next, reward=reward, valid=valid)
 
 
+def diverged(env: Env, trajectory: Trajectory) -> jax.Array:
+    """Whether the episode hit ``env.state_bound`` (an unstable closed loop). Bool."""
+    return jnp.any(jnp.abs(trajectory.x_next) >= env.state_bound)
+
+
 def episode_returns(
     env: Env,
     policy: Policy,
@@ -88,4 +93,3 @@ def episode_returns(
 
 evaluate = jax.jit(episode_returns, static_argnums=(0, 1), static_argnames=("clip",))
 """Jitted :func:`episode_returns`; ``vmap`` it over a batch of faults for sweeps."""
-

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxtransfer import _checks
-from jaxtransfer._linalg import broadcast_batch, matvec
+from jaxtransfer._linalg import broadcast_batch, matmul, matvec
 
 
 @struct.dataclass
@@ -38,13 +38,9 @@ def pinv(M: jax.Array) -> jax.Array:
 
 
 def _transform_core(A_s, B_s, A_t, B_t):
-    dtype = jnp.result_type(A_s, B_s, A_t, B_t)
-    with jax.enable_x64(True):
-        A_s, B_s, A_t, B_t = (jnp.asarray(v, jnp.float64) for v in (A_s, B_s, A_t, B_t))
-        B_t_pinv = jnp.linalg.pinv(B_t)
-        S = B_t_pinv @ (A_s - A_t)
-        M = B_t_pinv @ B_s
-        return S.astype(dtype), M.astype(dtype)
+    """``(S, M)`` in float64; call under ``jax.enable_x64``."""
+    B_t_pinv = jnp.linalg.pinv(B_t)
+    return B_t_pinv @ (A_s - A_t), B_t_pinv @ B_s
 
 
 _transform_batched = jax.jit(
@@ -76,8 +72,11 @@ def transform_matrices(A_s, B_s, A_t, B_t) -> Transform:
     _checks.trailing_shape("A_t", A_t, (n, n))
     _checks.trailing_shape("B_s", B_s, (n, m))
     _checks.trailing_shape("B_t", B_t, (n, m))
-    S, M = _transform_batched(*broadcast_batch(*(jnp.asarray(v) for v in (A_s, B_s, A_t, B_t))))
-    return Transform(S=S, M=M)
+    dtype = jnp.result_type(A_s, B_s, A_t, B_t)
+    with jax.enable_x64(True):
+        matrices = (jnp.asarray(v, jnp.float64) for v in (A_s, B_s, A_t, B_t))
+        S, M = _transform_batched(*broadcast_batch(*matrices))
+        return Transform(S=S.astype(dtype), M=M.astype(dtype))
 
 
 def transform_from_fault(A_s, B_s, F_A, F_B) -> Transform:
@@ -118,10 +117,20 @@ def make_transformed_policy(source_policy: Callable[[Any, jax.Array], jax.Array]
     return transformed_policy
 
 
+def mismatch_operator(A_s, B_s, A_t, B_t) -> jax.Array:
+    """``(I - B_t B_t^+) [A_s - A_t, B_s]``: ``(..., n, n + m)``.
+
+    Maps ``[x; u_s]`` to the part of the source's state change that no target action
+    can produce; zero when ``range([A_s - A_t, B_s])`` lies in ``range(B_t)``.
+    """
+    n = A_s.shape[-1]
+    wanted = jnp.concatenate([A_s - A_t, B_s], axis=-1)
+    projector = jnp.eye(n, dtype=wanted.dtype) - matmul(B_t, pinv(B_t))
+    return matmul(projector, wanted)
+
+
 def mismatch(A_s, B_s, A_t, B_t, x: jax.Array, u_s: jax.Array) -> jax.Array:
     """``||(I - B_t B_t^+)((A_s - A_t) x + B_s u_s)||``: the state change the target
     cannot reproduce with ``u_t = S x + M u_s``. Scalar for ``x: (n,)``, ``u_s: (m,)``."""
-    B_t_pinv = pinv(B_t)
-    wanted = matvec(A_s - A_t, x) + matvec(B_s, u_s)
-    achieved = matvec(B_t, matvec(B_t_pinv, wanted))
-    return jnp.linalg.norm(wanted - achieved)
+    operator = mismatch_operator(A_s, B_s, A_t, B_t)
+    return jnp.linalg.norm(matvec(operator, jnp.concatenate([x, u_s], axis=-1)))

@@ -16,7 +16,17 @@ def run_cli(*args):
 
 
 def test_reproduce_lqr_one_system(tmp_path):
-    code = main(["reproduce", "--tables", "lqr", "--systems", "temperature", "--out", str(tmp_path)])
+    code = main(
+        [
+            "reproduce",
+            "--tables",
+            "lqr",
+            "--systems",
+            "temperature",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert code == 0
     result = json.loads((tmp_path / "lqr.json").read_text())
     cells = result["systems"]["temperature"]

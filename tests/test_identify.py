@@ -57,7 +57,9 @@ def test_clean_spring_trajectories_give_the_zero_order_hold_map():
     augmented = np.zeros((n + 1, n + 1))
     augmented[:n, :n], augmented[:n, n:] = A * env.dt, B * env.dt
     zoh = scipy.linalg.expm(augmented)
-    np.testing.assert_allclose(np.eye(n) + env.dt * np.asarray(A_hat), zoh[:n, :n], atol=1e-4)
+    np.testing.assert_allclose(
+        np.eye(n) + env.dt * np.asarray(A_hat), zoh[:n, :n], atol=1e-4
+    )
     np.testing.assert_allclose(env.dt * np.asarray(B_hat), zoh[:n, n:], atol=1e-5)
 
 

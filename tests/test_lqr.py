@@ -80,7 +80,9 @@ def test_paper_systems_with_tiny_R(name):
         assert _rel(Sd, Xd) < 1e-7
         # CARE residual, scaled.
         res = A.T @ S + S @ A - S @ B @ np.linalg.solve(R, B.T @ S) + Q
-        assert np.abs(res).max() < 1e-6 * np.abs(S @ B @ np.linalg.solve(R, B.T @ S)).max()
+        assert (
+            np.abs(res).max() < 1e-6 * np.abs(S @ B @ np.linalg.solve(R, B.T @ S)).max()
+        )
 
 
 def test_scalar_closed_forms():
@@ -106,7 +108,9 @@ def test_dtype_and_batching():
     assert E.shape == (6, 3)
     vmapped = jax.jit(jax.vmap(lambda A, B: lqr(A, B, np.eye(3), 1.0)[0]))(As, Bs)
     for i in range(6):
-        np.testing.assert_allclose(K[i], lqr(As[i], Bs[i], np.eye(3), 1.0)[0], rtol=1e-4)
+        np.testing.assert_allclose(
+            K[i], lqr(As[i], Bs[i], np.eye(3), 1.0)[0], rtol=1e-4
+        )
         np.testing.assert_allclose(vmapped[i], K[i], rtol=1e-4)
 
 

@@ -51,7 +51,9 @@ def test_paper_step_matches_numpy_authors_env(name):
         )
         state = reset(env, x0)
         for t in range(150):
-            state, r, done = jitted_step(env, env.system.nominal_params, fault, state, actions[t])
+            state, r, done = jitted_step(
+                env, env.system.nominal_params, fault, state, actions[t]
+            )
             np.testing.assert_allclose(state.x, ref_x[t], rtol=1e-4, atol=1e-4)
             np.testing.assert_allclose(r, ref_r[t], rtol=1e-4, atol=1e-4)
             assert bool(done) == bool(ref_done[t]) or name != "cartpole"
@@ -71,7 +73,9 @@ def test_clean_rk4_matches_exact_zero_order_hold(name):
     for _ in range(10):
         x = RNG.uniform(-1, 1, n).astype(np.float32)
         u = RNG.uniform(-1, 1, 1).astype(np.float32)
-        state, _, _ = step(env, env.system.nominal_params, no_fault(n), reset(env, x), u)
+        state, _, _ = step(
+            env, env.system.nominal_params, no_fault(n), reset(env, x), u
+        )
         np.testing.assert_allclose(state.x, Ad @ x + Bd @ u, rtol=1e-5, atol=1e-6)
 
 
@@ -130,8 +134,10 @@ def test_rollout_masks_after_termination():
     assert bool(traj.valid[:steps].all()) and not bool(traj.valid[steps:].any())
     assert float(traj.reward.sum()) == steps
     # The state freezes at the failing step.
-    np.testing.assert_array_equal(traj.x_next[steps:], traj.x_next[steps - 1][None].repeat(
-        env.episode_length - steps, 0))
+    np.testing.assert_array_equal(
+        traj.x_next[steps:],
+        traj.x_next[steps - 1][None].repeat(env.episode_length - steps, 0),
+    )
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -141,7 +147,9 @@ def test_jit_vmap_over_faults_and_states_shapes(name):
     faults = jax.tree.map(lambda *a: jnp.stack(a), *[random_fault(n) for _ in range(3)])
     x0s = initial_states(env, 5, seed=1)
     K = jnp.zeros((1, n), jnp.float32)
-    batched = jax.jit(jax.vmap(evaluate, in_axes=(None, None, None, 0, None)), static_argnums=(0, 1))
+    batched = jax.jit(
+        jax.vmap(evaluate, in_axes=(None, None, None, 0, None)), static_argnums=(0, 1)
+    )
     returns = batched(env, linear_feedback, K, faults, x0s)
     assert returns.shape == (3, 5)
     for i in range(3):

@@ -2,10 +2,10 @@
 
 import pytest
 
+from jaxtransfer.systems import NAMES
 from jaxtransfer.tables import paper_values
 from jaxtransfer.tables.common import within
 from jaxtransfer.tables.lqr import lqr_rows
-from jaxtransfer.systems import NAMES
 
 
 @pytest.mark.parametrize("system", NAMES)

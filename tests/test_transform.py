@@ -62,7 +62,9 @@ def test_matched_fault_is_reproduced_exactly_on_a_linear_system():
         for _ in range(10):
             x, u_s = rng.normal(size=2), rng.normal(size=1)
             u_t = apply(t, x, u_s)
-            np.testing.assert_allclose(A_t @ x + B_t @ u_t, A_s @ x + B_s @ u_s, atol=1e-9)
+            np.testing.assert_allclose(
+                A_t @ x + B_t @ u_t, A_s @ x + B_s @ u_s, atol=1e-9
+            )
 
 
 def test_paper_temperature_and_cartpole_closed_forms():

@@ -85,7 +85,10 @@ def _stabilizable(A: np.ndarray, B: np.ndarray, discrete: bool) -> bool:
         unstable = abs(lam) >= 1 - 1e-12 if discrete else lam.real >= -1e-12
         if unstable:
             pencil = np.hstack([A - lam * np.eye(n), B])
-            if np.linalg.matrix_rank(pencil, tol=1e-9 * max(1.0, np.abs(pencil).max())) < n:
+            if (
+                np.linalg.matrix_rank(pencil, tol=1e-9 * max(1.0, np.abs(pencil).max()))
+                < n
+            ):
                 return False
     return True
 
@@ -102,15 +105,27 @@ def _validated(A, B, Q, R, discrete: bool):
     if concrete[2] and Q.ndim == 2:
         if not np.allclose(Q, Q.T, atol=1e-8 * max(1.0, np.abs(Q).max())):
             raise ValueError("Q must be symmetric")
-        if np.linalg.eigvalsh(Q.astype(np.float64)).min() < -1e-10 * max(1.0, np.abs(Q).max()):
+        if np.linalg.eigvalsh(Q.astype(np.float64)).min() < -1e-10 * max(
+            1.0, np.abs(Q).max()
+        ):
             raise ValueError("Q must be positive semi-definite")
-    if concrete[3] and R.ndim == 2:
-        if not np.allclose(R, R.T) or np.linalg.eigvalsh(R.astype(np.float64)).min() <= 0:
-            raise ValueError("R must be symmetric positive definite")
-    if concrete[0] and concrete[1] and A.ndim == 2 and B.ndim == 2:
-        if not _stabilizable(A.astype(np.float64), B.astype(np.float64), discrete):
-            kind = "|lambda| >= 1" if discrete else "Re(lambda) >= 0"
-            raise ValueError(f"(A, B) is not stabilisable: a mode with {kind} is uncontrollable")
+    if (
+        concrete[3]
+        and R.ndim == 2
+        and (
+            not np.allclose(R, R.T)
+            or np.linalg.eigvalsh(R.astype(np.float64)).min() <= 0
+        )
+    ):
+        raise ValueError("R must be symmetric positive definite")
+    both_concrete_2d = concrete[0] and concrete[1] and A.ndim == 2 and B.ndim == 2
+    if both_concrete_2d and not _stabilizable(
+        A.astype(np.float64), B.astype(np.float64), discrete
+    ):
+        kind = "|lambda| >= 1" if discrete else "Re(lambda) >= 0"
+        raise ValueError(
+            f"(A, B) is not stabilisable: a mode with {kind} is uncontrollable"
+        )
     return A, B, Q, R
 
 
@@ -119,7 +134,9 @@ def _solve(core, A, B, Q, R, discrete):
     dtype = jnp.result_type(A, B)
     complex_dtype = jnp.complex128 if dtype == jnp.float64 else jnp.complex64
     with jax.enable_x64(True):
-        K, X, E = core(*broadcast_batch(*(jnp.asarray(v, jnp.float64) for v in (A, B, Q, R))))
+        K, X, E = core(
+            *broadcast_batch(*(jnp.asarray(v, jnp.float64) for v in (A, B, Q, R)))
+        )
         return K.astype(dtype), X.astype(dtype), E.astype(complex_dtype)
 
 

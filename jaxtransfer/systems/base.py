@@ -99,7 +99,9 @@ def linearize(
     return jax.jacfwd(field, argnums=(0, 1))(x, u)
 
 
-def rotation_fault(angle_A: float, scale_A: float, angle_B: float, scale_B: float) -> Fault:
+def rotation_fault(
+    angle_A: float, scale_A: float, angle_B: float, scale_B: float
+) -> Fault:
     """``F_A = s_A Rot(theta_A)^T``, ``F_B = s_B Rot(theta_B)^T`` for 2-state systems.
 
     ``Rot(theta) = [[cos, -sin], [sin, cos]]``, as in the authors' code.

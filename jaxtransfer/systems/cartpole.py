@@ -35,7 +35,9 @@ def drift(params: CartpoleParams, x: jax.Array) -> jax.Array:
     """The drift field ``f(x)``: ``(4,)``."""
     theta, omega, v = x[0], x[1], x[3]
     den = _denominator(params, theta)
-    push = params.m_p * jnp.sin(theta) * (params.g * jnp.cos(theta) - params.l * omega**2)
+    push = (
+        params.m_p * jnp.sin(theta) * (params.g * jnp.cos(theta) - params.l * omega**2)
+    )
     omega_dot = (
         (params.g / params.l) * jnp.sin(theta)
         - params.k_f * omega / (params.m_p * params.l**2)
@@ -49,7 +51,9 @@ def input_field(params: CartpoleParams, x: jax.Array) -> jax.Array:
     theta = x[0]
     den = _denominator(params, theta)
     zero = jnp.zeros((), x.dtype)
-    return jnp.stack([zero, jnp.cos(theta) / (params.l * den), zero, 1.0 / den])[:, None]
+    return jnp.stack([zero, jnp.cos(theta) / (params.l * den), zero, 1.0 / den])[
+        :, None
+    ]
 
 
 SYSTEM = System(

@@ -50,7 +50,9 @@ def write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def write_table(result: dict, paper: dict, out_dir: Path, name: str, title: str) -> None:
+def write_table(
+    result: dict, paper: dict, out_dir: Path, name: str, title: str
+) -> None:
     """Write ``{name}.json`` (the result) and ``{name}.md`` (ours beside the paper's).
 
     ``result["systems"][system][row]`` is a :func:`cell`; ``paper[system][row]`` is the

@@ -30,7 +30,9 @@ def lqr_rows(system: str, preset: str = "paper", seed: int = 0) -> dict:
     return {
         "pi_s_on_Pt": cell(evaluate(env, linear_feedback, K_s, fault, x0s)),
         "pi_lqr_on_Pt": cell(evaluate(env, linear_feedback, K_t, fault, x0s)),
-        "pi_t_on_Pt": cell(evaluate(env, transformed_feedback, (K_s, transform), fault, x0s)),
+        "pi_t_on_Pt": cell(
+            evaluate(env, transformed_feedback, (K_s, transform), fault, x0s)
+        ),
     }
 
 

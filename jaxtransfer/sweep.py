@@ -1,0 +1,397 @@
+"""Sweeps over many faults: a jitted, vmapped chunk inside an honest Python outer loop.
+
+The hot path is pure and compiled: one chunk of faults goes through one ``jit(vmap)``
+call of a controller's evaluator (:data:`EVALUATORS`), optionally sharded over local
+devices along the fault axis. Around it, NOT jitted, a thin loop writes each finished
+chunk atomically to ``<out>/<system>/<controller>/chunks/``, skips chunks already
+on disk (so rerunning an interrupted command resumes it), prints progress, and at the
+end concatenates the per-fault arrays into ``arrays.npz`` and summarises them in
+``summary.json``.
+"""
+
+import dataclasses
+import hashlib
+import json
+import os
+import sys
+import tempfile
+import time
+import zipfile
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxtransfer import faults as fault_families
+from jaxtransfer import metrics
+from jaxtransfer._linalg import matmul
+from jaxtransfer.control import linear_feedback, lqr
+from jaxtransfer.env import Env, initial_states
+from jaxtransfer.identify import fit_linear_core
+from jaxtransfer.rollout import rollout
+from jaxtransfer.systems import Fault, linearize, make, no_fault
+from jaxtransfer.transform import mismatch_operator, transform_matrices
+
+CONTROLLERS = ("lqr",)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """One sweep: a system, a controller and a fault family.
+
+    Attributes:
+        system: a name from ``jaxtransfer.systems.NAMES``.
+        controller: a name from :data:`CONTROLLERS`.
+        family: a fault family from ``jaxtransfer.faults.FAMILIES`` or an ``.npz`` path.
+        faults: number of faults.
+        seed: seeds the fault sampler and the evaluation initial states.
+        preset: ``"clean"`` (default) or ``"paper"``.
+        chunk_size: faults per compiled call and per file on disk.
+        devices: local devices to shard each chunk's fault axis over.
+        buffer_episodes: episodes of ``pi_s`` on the target used to identify it (paper: 5).
+        source_episodes: episodes of ``pi_s`` on the source used to identify it (paper: 1).
+    """
+
+    system: str
+    controller: str
+    family: str
+    faults: int
+    seed: int = 0
+    preset: str = "clean"
+    chunk_size: int = 512
+    devices: int = 1
+    buffer_episodes: int = 5
+    source_episodes: int = 1
+
+    def __post_init__(self):
+        make(self.system, self.preset)  # validates both names
+        if self.controller not in CONTROLLERS:
+            raise ValueError(
+                f"unknown controller {self.controller!r}; choose from {CONTROLLERS}"
+            )
+        for name in (
+            "faults",
+            "chunk_size",
+            "devices",
+            "buffer_episodes",
+            "source_episodes",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.chunk_size % self.devices:
+            raise ValueError(
+                f"chunk_size ({self.chunk_size}) must be a multiple of devices ({self.devices})"
+            )
+        episodes = make(self.system, self.preset).eval_episodes
+        if self.buffer_episodes > episodes:
+            raise ValueError(
+                f"buffer_episodes must be <= {episodes} (evaluation episodes)"
+            )
+
+    def fingerprint(self) -> str:
+        """A hash of everything that determines the per-fault results (not ``devices``)."""
+        fields = dataclasses.asdict(self)
+        del fields["devices"]
+        return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[
+            :16
+        ]
+
+
+# --------------------------------------------------------------------------------------
+# Classical evaluator: LQR (jitted, vmapped over the faults of a chunk)
+# --------------------------------------------------------------------------------------
+
+
+def _flatten_episodes(trajectories):
+    """``(E, T, ...)`` trajectories -> ``(E T, ...)`` rows and their ``(E T,)`` mask."""
+    rows = lambda a: a.reshape((-1, *a.shape[2:]))  # noqa: E731
+    return (
+        rows(trajectories.x),
+        rows(trajectories.u),
+        rows(trajectories.x_next),
+        rows(trajectories.valid),
+    )
+
+
+def _lqr_context(env: Env, config: SweepConfig) -> dict:
+    """Everything shared by all faults: the source gain and the identified source model."""
+    A_s, B_s = linearize(env.system)
+    K_s, _, _ = lqr(A_s, B_s, env.Q, env.R)
+    x0s = initial_states(env, env.eval_episodes, config.seed)
+    source_runs = jax.vmap(
+        lambda x0: rollout(
+            env, linear_feedback, K_s, no_fault(env.system.state_dim), x0
+        )
+    )(x0s[: config.source_episodes])
+    A_s_hat, B_s_hat, source_fit = fit_linear_core(
+        *_flatten_episodes(source_runs), env.dt
+    )
+    return dict(
+        A_s=A_s,
+        B_s=B_s,
+        K_s=K_s,
+        x0s=x0s,
+        A_s_hat=A_s_hat,
+        B_s_hat=B_s_hat,
+        source_rank=source_fit.rank,
+    )
+
+
+LQR_POLICIES = (
+    "source",
+    "transfer_known",
+    "transfer_identified",
+    "oracle",
+    "certainty_equivalent",
+)
+"""The policies an LQR sweep evaluates on each target, in the order of their gains."""
+
+
+def lqr_fault(env: Env, config: SweepConfig, context: dict, fault: Fault) -> dict:
+    """Per-fault LQR results (one fault; ``vmap`` it): ``(E,)`` episode returns per
+    policy of :data:`LQR_POLICIES`, divergence flags, identification diagnostics and
+    transform residuals.
+
+    Policies on ``P_t``: ``source`` (``K_s``), ``transfer_known`` (transform from the
+    true fault), ``transfer_identified`` (transform from models fitted to ``pi_s``'s
+    episodes), ``oracle`` (LQR on the true target linearisation) and
+    ``certainty_equivalent`` (LQR on the identified target model). Every one is a
+    linear feedback ``u = -K x`` (a transformed gain is ``K_F = M K_s - S``), so all
+    five run through one compiled rollout, vmapped over their gains.
+    """
+    A_s, B_s, K_s, x0s = context["A_s"], context["B_s"], context["K_s"], context["x0s"]
+    A_t, B_t = matmul(fault.F_A, A_s), matmul(fault.F_B, B_s)
+    episodes = jax.vmap(  # over gains, then initial states
+        jax.vmap(
+            lambda K, x0: rollout(env, linear_feedback, K, fault, x0), in_axes=(None, 0)
+        ),
+        in_axes=(0, None),
+    )
+
+    source = jax.tree.map(lambda a: a[0], episodes(K_s[None], x0s))
+    buffer = jax.tree.map(lambda a: a[: config.buffer_episodes], source)
+    A_t_hat, B_t_hat, fit = fit_linear_core(*_flatten_episodes(buffer), env.dt)
+
+    # Known and identified models side by side: one transform and one LQR solve each.
+    A_src = jnp.stack([A_s, context["A_s_hat"]])
+    B_src = jnp.stack([B_s, context["B_s_hat"]])
+    A_tgt, B_tgt = jnp.stack([A_t, A_t_hat]), jnp.stack([B_t, B_t_hat])
+    transforms = transform_matrices(A_src, B_src, A_tgt, B_tgt)
+    K_transfer = (
+        matmul(transforms.M, jnp.broadcast_to(K_s, (2, *K_s.shape))) - transforms.S
+    )
+    K_design, _, E_design = lqr(A_tgt, B_tgt, env.Q, env.R)
+    stabilising = jnp.all(jnp.isfinite(K_design), axis=(-2, -1)) & jnp.all(
+        jnp.real(E_design) < 0, axis=-1
+    )
+    K_design = jnp.where(stabilising[:, None, None], K_design, 0.0)
+
+    gains = jnp.concatenate([K_s[None], K_transfer, K_design])
+    runs = episodes(gains, x0s)  # (5, E, T, ...)
+    returns = runs.reward.sum(-1)
+    hit_bound = jnp.any(jnp.abs(runs.x_next) >= env.state_bound, axis=(-3, -2, -1))
+    out = {f"returns_{name}": returns[i] for i, name in enumerate(LQR_POLICIES)}
+    out |= {f"diverged_{name}": hit_bound[i] for i, name in enumerate(LQR_POLICIES)}
+    residual = jnp.linalg.norm(
+        mismatch_operator(A_src, B_src, A_tgt, B_tgt), axis=(-2, -1)
+    )
+    out |= {
+        "oracle_valid": stabilising[0],
+        "certainty_equivalent_valid": stabilising[1],
+        "identified_full_rank": fit.rank == A_s.shape[-1] + B_s.shape[-1],
+        "identified_condition": fit.condition,
+        "mismatch_known": residual[0],
+        "mismatch_identified": residual[1],
+    }
+    return out
+
+
+EVALUATORS: dict[str, tuple[Callable, Callable]] = {"lqr": (_lqr_context, lqr_fault)}
+"""``controller -> (context(env, config), per_fault(env, config, context, fault))``."""
+
+
+# --------------------------------------------------------------------------------------
+# The outer loop (NOT jitted): chunks on disk, resume, progress, summary
+# --------------------------------------------------------------------------------------
+
+
+class ChunkError(ValueError):
+    """A chunk file on disk is unreadable or belongs to a different sweep."""
+
+
+def _save_chunk(path: Path, arrays: dict, meta: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
+    os.close(fd)
+    np.savez(tmp, __meta__=np.asarray(json.dumps(meta)), **arrays)
+    os.replace(tmp, path)
+
+
+def _load_chunk(path: Path, meta: dict) -> dict:
+    try:
+        with np.load(path) as data:
+            stored = json.loads(str(data["__meta__"]))
+            arrays = {k: data[k] for k in data.files if k != "__meta__"}
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as error:
+        raise ChunkError(
+            f"chunk file {path} is corrupt ({type(error).__name__}: {error}); delete it "
+            "and rerun the same command to recompute it"
+        ) from None
+    if stored != meta:
+        raise ChunkError(
+            f"chunk file {path} belongs to a different sweep ({stored} != {meta}); use "
+            "another --out or delete the folder"
+        )
+    return arrays
+
+
+def _sharded(tree, devices: int):
+    if devices == 1:
+        return tree
+    available = jax.local_devices()
+    if devices > len(available):
+        raise ValueError(
+            f"--devices {devices} but only {len(available)} local device(s); on CPU set "
+            f"XLA_FLAGS=--xla_force_host_platform_device_count={devices}"
+        )
+    mesh = jax.sharding.Mesh(np.array(available[:devices]), ("faults",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("faults"))
+    return jax.device_put(tree, sharding)
+
+
+def _progress(
+    label: str, done: int, total: int, faults_done: int, faults: int, t0: float
+):
+    elapsed = time.perf_counter() - t0
+    eta = elapsed / max(done, 1) * (total - done)
+    print(
+        f"\r[{label}] chunk {done}/{total} ({faults_done}/{faults} faults) "
+        f"{elapsed:.1f} s elapsed, ETA {eta:.1f} s",
+        end="\n" if done == total else "",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+def run_sweep(config: SweepConfig, out: Path, verbose: bool = True) -> dict:
+    """Run (or resume) one sweep; returns its summary and writes arrays and summary.
+
+    Files under ``out/<system>/<controller>/``: ``chunks/chunk_#####.npz`` (one per
+    chunk, written atomically), then ``arrays.npz`` (all faults) and ``summary.json``.
+    """
+    env = make(config.system, config.preset)
+    faults = fault_families.sample(
+        config.family, env.system, config.faults, config.seed
+    )
+    total = faults.F_A.shape[0]
+    folder = Path(out) / config.system / config.controller
+    context_fn, per_fault = EVALUATORS[config.controller]
+    context = None
+    evaluate_chunk = jax.jit(
+        jax.vmap(lambda c, f: per_fault(env, config, c, f), in_axes=(None, 0))
+    )
+    size = config.chunk_size
+    n_chunks = -(-total // size)
+    t0 = time.perf_counter()
+    chunks = []
+    for i in range(n_chunks):
+        path = folder / "chunks" / f"chunk_{i:05d}.npz"
+        chunk = jax.tree.map(lambda a: a[i * size : (i + 1) * size], faults)
+        count = chunk.F_A.shape[0]
+        meta = {
+            "fingerprint": config.fingerprint(),
+            "chunk": i,
+            "faults": count,
+            "fault_sha256": hashlib.sha256(
+                np.asarray(chunk.F_A).tobytes() + np.asarray(chunk.F_B).tobytes()
+            ).hexdigest()[:16],
+        }
+        if path.exists():
+            chunks.append(_load_chunk(path, meta))
+        else:
+            if context is None:
+                context = context_fn(env, config)
+            padded = jax.tree.map(
+                lambda a: jnp.concatenate(
+                    [a, jnp.broadcast_to(a[-1:], (size - count, *a.shape[1:]))]
+                ),
+                chunk,
+            )
+            result = evaluate_chunk(context, _sharded(padded, config.devices))
+            arrays = {k: np.asarray(v)[:count] for k, v in result.items()}
+            _save_chunk(path, arrays, meta)
+            chunks.append(arrays)
+        if verbose:
+            _progress(
+                f"{config.system}/{config.controller}",
+                i + 1,
+                n_chunks,
+                min((i + 1) * size, total),
+                total,
+                t0,
+            )
+    arrays = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    arrays["F_A"], arrays["F_B"] = np.asarray(faults.F_A), np.asarray(faults.F_B)
+    arrays["fault_magnitude"] = np.asarray(fault_families.magnitude(faults))
+    np.savez(folder / "arrays.npz", **arrays)
+    summary = summarise(arrays) | {
+        "config": dataclasses.asdict(config),
+        "wall_time_s": round(time.perf_counter() - t0, 2),
+    }
+    (folder / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+
+
+def _describe(values: np.ndarray) -> dict:
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return {"count": 0}
+    return {"count": int(finite.size), "mean": float(finite.mean())} | {
+        f"q{int(q * 100):02d}": float(np.quantile(finite, q)) for q in QUANTILES
+    }
+
+
+def summarise(arrays: dict) -> dict:
+    """Medians, quantiles, positive-transfer rates and flag counts of a sweep's arrays."""
+    J = {
+        k[len("returns_") :]: arrays[k].mean(-1)
+        for k in arrays
+        if k.startswith("returns_")
+    }
+    summary = {
+        "faults": int(J["source"].shape[0]),
+        "mean_return": {k: _describe(v) for k, v in J.items()},
+    }
+    for variant in ("transfer_known", "transfer_identified"):
+        jump = np.asarray(metrics.jumpstart(J[variant], J["source"]))
+        oracle_ok = arrays["oracle_valid"].astype(bool)
+        normalised = np.asarray(
+            metrics.normalised_jumpstart(J[variant], J["source"], J["oracle"])
+        )
+        summary[variant] = {
+            "jumpstart": _describe(jump),
+            "normalised_jumpstart": _describe(np.where(oracle_ok, normalised, np.nan)),
+            "positive_transfer_rate": float(
+                metrics.positive_transfer_rate(J[variant], J["source"])
+            ),
+        }
+    summary["transfer_identified"]["beats_certainty_equivalent_rate"] = float(
+        np.mean(J["transfer_identified"] > J["certainty_equivalent"])
+    )
+    summary["flags"] = {
+        k: int(np.sum(arrays[k])) for k in arrays if k.startswith("diverged_")
+    } | {
+        "oracle_invalid": int(np.sum(~arrays["oracle_valid"].astype(bool))),
+        "certainty_equivalent_invalid": int(
+            np.sum(~arrays["certainty_equivalent_valid"].astype(bool))
+        ),
+        "identification_rank_deficient": int(
+            np.sum(~arrays["identified_full_rank"].astype(bool))
+        ),
+    }
+    return summary
