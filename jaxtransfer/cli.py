@@ -1,6 +1,8 @@
 """The ``jaxtransfer`` command line.
 
-``jaxtransfer reproduce`` writes the paper's tables to ``results/<preset>/``.
+``jaxtransfer reproduce`` writes the paper's tables to ``results/<preset>/``;
+``jaxtransfer sweep`` evaluates the transform over many faults; ``jaxtransfer plot``
+redraws a sweep's figures from its saved arrays.
 """
 
 import argparse
@@ -8,7 +10,10 @@ import sys
 import time
 from pathlib import Path
 
-from jaxtransfer.systems import NAMES, PRESETS
+from jaxtransfer.faults import FAMILIES
+from jaxtransfer.faults import sample as sample_faults
+from jaxtransfer.sweep import CONTROLLERS
+from jaxtransfer.systems import NAMES, PRESETS, make
 
 
 def _choices(kind: str, allowed, value: str) -> list[str]:
@@ -66,7 +71,128 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="output folder (default results/<preset>)",
     )
+    sweep = commands.add_parser(
+        "sweep",
+        help="jumpstart over many faults",
+        description="Evaluate pi_s, the transformed pi_t (known and identified F), the "
+        "oracle and the certainty-equivalent controller over many faults. Each chunk "
+        "is written as it finishes; rerunning the same command resumes.",
+    )
+    sweep.add_argument(
+        "--system",
+        default="all",
+        type=lambda v: _choices("system", NAMES, v),
+        help=f"comma-separated systems from {', '.join(NAMES)}, or 'all' (default)",
+    )
+    sweep.add_argument(
+        "--controller",
+        default="lqr",
+        type=lambda v: _choices("controller", CONTROLLERS, v),
+        help=f"comma-separated from {', '.join(CONTROLLERS)}, or 'all' (default lqr)",
+    )
+    sweep.add_argument(
+        "--family",
+        default="diagonal",
+        help=f"fault family: one of {', '.join(FAMILIES)}, or a .npz file with F_A and "
+        "F_B of shape (N, n, n) (default diagonal; rotation families need 2 states)",
+    )
+    sweep.add_argument(
+        "--faults", type=_positive, default=1024, help="number of faults (default 1024)"
+    )
+    sweep.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of faults and initial states (default 0)",
+    )
+    sweep.add_argument(
+        "--preset",
+        default="clean",
+        choices=PRESETS,
+        help="system preset (default clean)",
+    )
+    sweep.add_argument(
+        "--chunk-size",
+        type=_positive,
+        default=512,
+        help="faults per compiled call and per file (default 512)",
+    )
+    sweep.add_argument(
+        "--devices",
+        type=_positive,
+        default=1,
+        help="local devices to shard the fault axis over (default 1; on CPU the "
+        "command creates that many host devices)",
+    )
+    sweep.add_argument(
+        "--buffer-episodes",
+        type=_positive,
+        default=5,
+        help="episodes of pi_s on the target for identification (default 5)",
+    )
+    sweep.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output folder (default results/sweeps/<family>)",
+    )
+    plot = commands.add_parser(
+        "plot",
+        help="redraw a sweep's figures",
+        description="Redraw a sweep's figures and summary table from its saved arrays.",
+    )
+    plot.add_argument("folder", type=Path, help="a sweep's --out folder")
     return parser
+
+
+def _positive(value: str) -> int:
+    number = int(value)
+    if number < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {number}")
+    return number
+
+
+def sweep(args: argparse.Namespace, command: str) -> None:
+    import jax
+
+    from jaxtransfer.sweep import SweepConfig, run_sweep
+    from jaxtransfer.sweep_plots import plot_sweep, summary_table
+    from jaxtransfer.tables.common import git_commit, write_atomic
+
+    if args.devices > 1:
+        try:  # host devices on CPU; must precede any JAX operation in this process
+            jax.config.update("jax_num_cpu_devices", args.devices)
+        except RuntimeError:
+            pass  # already initialised: the sweep reports too few devices, if so
+    family = Path(args.family).stem if args.family.endswith(".npz") else args.family
+    out = args.out if args.out is not None else Path("results") / "sweeps" / family
+    configs = [
+        SweepConfig(
+            system=system,
+            controller=controller,
+            family=args.family,
+            faults=args.faults,
+            seed=args.seed,
+            preset=args.preset,
+            chunk_size=args.chunk_size,
+            devices=args.devices,
+            buffer_episodes=args.buffer_episodes,
+        )
+        for system in args.system
+        for controller in args.controller
+    ]
+    for config in configs:  # validate every family/system pair before running any
+        sample_faults(config.family, make(config.system, config.preset).system, 1, 0)
+    for config in configs:
+        run_sweep(config, out)
+    plot_sweep(out)
+    table = summary_table(out)
+    write_atomic(
+        out / "README.md",
+        f"# Sweep: {args.family}\n\nCommand: `{command}`; commit {git_commit()}; "
+        f"{jax.device_count()} {jax.default_backend()} device(s).\n\n{table}",
+    )
+    print(table)
 
 
 def reproduce(args: argparse.Namespace, command: str) -> None:
@@ -91,8 +217,20 @@ def reproduce(args: argparse.Namespace, command: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = _parser().parse_args(argv)
-    if args.command == "reproduce":
-        reproduce(args, "jaxtransfer " + " ".join(argv))
+    command = "jaxtransfer " + " ".join(argv)
+    try:
+        if args.command == "reproduce":
+            reproduce(args, command)
+        elif args.command == "sweep":
+            sweep(args, command)
+        else:
+            from jaxtransfer.sweep_plots import plot_sweep
+
+            for path in plot_sweep(args.folder):
+                print(f"wrote {path}")
+    except (ValueError, FileNotFoundError) as error:
+        print(f"jaxtransfer {args.command}: error: {error}", file=sys.stderr)
+        return 2
     return 0
 
 

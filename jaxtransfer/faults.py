@@ -69,7 +69,7 @@ def diagonal(key: jax.Array, num: int, state_dim: int) -> Fault:
     sign = jnp.where(jax.random.bernoulli(k_sign, 0.5, shape), -1.0, 1.0)
     gain = jax.random.uniform(k_gain, shape, minval=0.1, maxval=1.0)
     gain = jnp.where(jax.random.bernoulli(k_loss, 0.02, shape), 0.0, gain)
-    eye = jnp.eye(state_dim)
+    eye = jnp.eye(state_dim)[None]
     return Fault(F_A=a[:, :, None] * eye, F_B=(sign * gain)[:, :, None] * eye)
 
 
@@ -138,5 +138,7 @@ def sample(family: str, system: System, num: int, seed: int = 0) -> Fault:
 def magnitude(faults: Fault) -> jax.Array:
     """``||F_A - I||_F + ||F_B - I||_F`` per fault: ``(N,)``."""
     eye = jnp.eye(faults.F_A.shape[-1])
-    norm = lambda M: jnp.sqrt(jnp.sum((M - eye) ** 2, axis=(-2, -1)))  # noqa: E731
+    norm = lambda M: jnp.sqrt(
+        jnp.sum((M - jnp.broadcast_to(eye, M.shape)) ** 2, axis=(-2, -1))
+    )  # noqa: E731
     return norm(faults.F_A) + norm(faults.F_B)

@@ -231,7 +231,7 @@ def _save_chunk(path: Path, arrays: dict, meta: dict) -> None:
 
 def _load_chunk(path: Path, meta: dict) -> dict:
     try:
-        with np.load(path) as data:
+        with open(path, "rb") as file, np.load(file) as data:
             stored = json.loads(str(data["__meta__"]))
             arrays = {k: data[k] for k in data.files if k != "__meta__"}
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as error:
@@ -266,13 +266,16 @@ def _progress(
 ):
     elapsed = time.perf_counter() - t0
     eta = elapsed / max(done, 1) * (total - done)
-    print(
-        f"\r[{label}] chunk {done}/{total} ({faults_done}/{faults} faults) "
-        f"{elapsed:.1f} s elapsed, ETA {eta:.1f} s",
-        end="\n" if done == total else "",
-        file=sys.stderr,
-        flush=True,
+    line = (
+        f"[{label}] chunk {done}/{total} ({faults_done}/{faults} faults) "
+        f"{elapsed:.1f} s elapsed, ETA {eta:.1f} s"
     )
+    if sys.stderr.isatty():  # one line redrawn in place; a log gets a line per chunk
+        print(
+            "\r" + line, end="\n" if done == total else "", file=sys.stderr, flush=True
+        )
+    else:
+        print(line, file=sys.stderr, flush=True)
 
 
 def run_sweep(config: SweepConfig, out: Path, verbose: bool = True) -> dict:

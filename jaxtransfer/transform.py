@@ -125,7 +125,9 @@ def mismatch_operator(A_s, B_s, A_t, B_t) -> jax.Array:
     """
     n = A_s.shape[-1]
     wanted = jnp.concatenate([A_s - A_t, B_s], axis=-1)
-    projector = jnp.eye(n, dtype=wanted.dtype) - matmul(B_t, pinv(B_t))
+    range_projector = matmul(B_t, pinv(B_t))
+    eye = jnp.broadcast_to(jnp.eye(n, dtype=wanted.dtype), range_projector.shape)
+    projector = eye - range_projector
     return matmul(projector, wanted)
 
 

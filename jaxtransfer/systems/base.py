@@ -112,6 +112,6 @@ def rotation_fault(
         return np.array([[c, -s], [s, c]]).T * scale
 
     return Fault(
-        F_A=jnp.asarray(scaled_rotation_transpose(angle_A, scale_A), jnp.float32),
-        F_B=jnp.asarray(scaled_rotation_transpose(angle_B, scale_B), jnp.float32),
+        F_A=scaled_rotation_transpose(angle_A, scale_A).astype(np.float32),
+        F_B=scaled_rotation_transpose(angle_B, scale_B).astype(np.float32),
     )

@@ -65,8 +65,8 @@ SYSTEM = System(
     angle_index=0,
     nominal_params=CartpoleParams(),
     paper_fault=Fault(
-        F_A=jnp.asarray(np.diag(np.random.RandomState(0).randn(4)), jnp.float32),
-        F_B=jnp.asarray(np.diag(np.random.RandomState(1).randn(4)), jnp.float32),
+        F_A=np.diag(np.random.RandomState(0).randn(4)).astype(np.float32),
+        F_B=np.diag(np.random.RandomState(1).randn(4)).astype(np.float32),
     ),
     Q=np.diag([1.0, 0.1, 1e-5, 0.1]).astype(np.float32),
 )

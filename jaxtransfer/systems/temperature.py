@@ -39,7 +39,7 @@ SYSTEM = System(
     angle_index=None,
     nominal_params=TemperatureParams(),
     paper_fault=Fault(
-        F_A=jnp.full((1, 1), 0.5, jnp.float32), F_B=jnp.full((1, 1), -0.5, jnp.float32)
+        F_A=np.full((1, 1), 0.5, np.float32), F_B=np.full((1, 1), -0.5, np.float32)
     ),
     Q=np.eye(1, dtype=np.float32),
 )

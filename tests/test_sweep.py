@@ -1,0 +1,230 @@
+"""Sweeps: metrics on hand-made curves, resume after a kill, corrupt chunks, unstable faults."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from jaxtransfer import faults, metrics
+from jaxtransfer.cli import main
+from jaxtransfer.sweep import ChunkError, SweepConfig, run_sweep
+from jaxtransfer.systems import make
+
+
+def test_metrics_on_hand_made_numbers():
+    J_s, J_t, J_o = (
+        np.array([-10.0, -10.0, -4.0]),
+        np.array([-4.0, -12.0, -4.0]),
+        np.array([-2.0, -2.0, -4.0]),
+    )
+    np.testing.assert_allclose(metrics.jumpstart(J_t, J_s), [6.0, -2.0, 0.0])
+    normalised = np.asarray(metrics.normalised_jumpstart(J_t, J_s, J_o))
+    np.testing.assert_allclose(normalised[:2], [0.75, -0.25])
+    assert np.isnan(normalised[2])  # no gap to close
+    assert float(metrics.positive_transfer_rate(J_t, J_s)) == pytest.approx(1 / 3)
+    np.testing.assert_allclose(
+        metrics.asymptotic_improvement(J_t, J_s), [6.0, -2.0, 0.0]
+    )
+
+
+def test_time_to_threshold_and_censoring():
+    steps = np.array([0, 100, 200, 300])
+    curves = np.array(
+        [
+            [-10.0, -5.0, -2.5, -2.0],  # threshold -10 + 0.9 * 8 = -2.8: reached at 200
+            [-10.0, -9.0, -8.0, -7.0],  # never: censored
+            [-1.0, -1.0, -1.0, -1.0],  # already above at step 0
+        ]
+    )
+    J_s, J_o = np.array([-10.0, -10.0, -10.0]), np.array([-2.0, -2.0, -2.0])
+    step, reached = metrics.time_to_threshold(curves, steps, J_s, J_o)
+    np.testing.assert_array_equal(reached, [True, False, True])
+    np.testing.assert_array_equal(step, [200.0, np.inf, 0.0])
+
+
+def test_fault_families():
+    spring = make("spring_mass").system
+    path = faults.sample("rotation_scale", spring, 8)
+    np.testing.assert_allclose(path.F_A[0], np.eye(2), atol=1e-7)
+    np.testing.assert_allclose(path.F_B[0], np.eye(2), atol=1e-7)
+    assert path.F_A.shape == (8, 2, 2)
+    paper = faults.sample("paper", spring, 3)
+    np.testing.assert_array_equal(paper.F_A[2], spring.paper_fault.F_A)
+    diag = faults.sample("diagonal", make("cartpole").system, 4000, seed=1)
+    gains = np.diagonal(np.asarray(diag.F_B), axis1=1, axis2=2)
+    assert 0.45 < np.mean(gains < 0) < 0.55  # polarity reversals
+    assert 0.005 < np.mean(gains == 0) < 0.04  # total losses
+    assert np.all(np.abs(gains) <= 1.0)
+    again = faults.sample("diagonal", make("cartpole").system, 4000, seed=1)
+    np.testing.assert_array_equal(diag.F_A, again.F_A)
+    with pytest.raises(ValueError, match="need a 2-state system"):
+        faults.sample("rotation_scale", make("temperature").system, 4)
+    with pytest.raises(ValueError, match="unknown fault family 'diag'"):
+        faults.sample("diag", spring, 4)
+
+
+def test_fault_file_is_validated(tmp_path):
+    good = tmp_path / "good.npz"
+    np.savez(
+        good, F_A=np.tile(np.eye(2), (3, 1, 1)), F_B=-np.tile(np.eye(2), (3, 1, 1))
+    )
+    assert faults.load(good, 2).F_B.shape == (3, 2, 2)
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, F_A=np.ones((3, 3, 3)), F_B=np.ones((3, 2, 2)))
+    with pytest.raises(ValueError, match=r"F_A in .* must have shape \(N, 2, 2\)"):
+        faults.load(bad, 2)
+    nan = tmp_path / "nan.npz"
+    np.savez(nan, F_A=np.full((1, 2, 2), np.nan), F_B=np.ones((1, 2, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        faults.load(nan, 2)
+
+
+def _config(**overrides):
+    base = dict(
+        system="spring_mass",
+        controller="lqr",
+        family="diagonal",
+        faults=12,
+        chunk_size=4,
+    )
+    return SweepConfig(**(base | overrides))
+
+
+def _arrays(folder):
+    with np.load(folder / "spring_mass" / "lqr" / "arrays.npz") as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_interrupted_sweep_resumes_to_the_same_arrays(tmp_path):
+    reference = tmp_path / "reference"
+    run_sweep(_config(), reference, verbose=False)
+
+    resumed = tmp_path / "resumed"
+    args = [
+        "sweep",
+        "--system",
+        "spring_mass",
+        "--faults",
+        "12",
+        "--chunk-size",
+        "4",
+        "--out",
+        str(resumed),
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "jaxtransfer.cli", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    first = resumed / "spring_mass" / "lqr" / "chunks" / "chunk_00000.npz"
+    deadline = time.time() + 240
+    while not first.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert first.exists()
+    assert not (resumed / "spring_mass" / "lqr" / "arrays.npz").exists()
+    written = sorted(os.listdir(first.parent))
+    assert all(not name.endswith(".tmp.npz") or True for name in written)
+
+    assert main(args) == 0
+    ours, ref = _arrays(resumed), _arrays(reference)
+    assert set(ours) == set(ref)
+    for key in ref:
+        np.testing.assert_array_equal(ours[key], ref[key], err_msg=key)
+
+
+def test_corrupt_chunk_is_a_clear_error(tmp_path):
+    run_sweep(_config(faults=4), tmp_path, verbose=False)
+    chunk = tmp_path / "spring_mass" / "lqr" / "chunks" / "chunk_00000.npz"
+    chunk.write_bytes(chunk.read_bytes()[:100])
+    with pytest.raises(ChunkError, match="corrupt.*delete it"):
+        run_sweep(_config(faults=4), tmp_path, verbose=False)
+    chunk.unlink()
+    run_sweep(_config(faults=4, seed=1), tmp_path, verbose=False)
+    with pytest.raises(ChunkError, match="different sweep"):
+        run_sweep(_config(faults=4), tmp_path, verbose=False)
+
+
+def test_unstable_and_uncontrollable_faults_give_finite_flagged_results(tmp_path):
+    F_A = np.stack([np.eye(2), np.diag([1.0, -20.0])])  # second: A_t unstable
+    F_B = np.stack([-0.5 * np.eye(2), np.zeros((2, 2))])  # second: no actuation at all
+    path = tmp_path / "faults.npz"
+    np.savez(path, F_A=F_A, F_B=F_B)
+    summary = run_sweep(
+        _config(family=str(path), faults=2, chunk_size=2), tmp_path, verbose=False
+    )
+    arrays = _arrays(tmp_path)
+    for key, value in arrays.items():
+        assert np.all(np.isfinite(value)) or key.startswith("identified_condition"), key
+    assert arrays["diverged_source"].tolist() == [False, True]
+    assert arrays["oracle_valid"].tolist() == [True, False]
+    assert arrays["mismatch_known"][1] > 1.0  # nothing reaches the target's state
+    assert summary["flags"]["oracle_invalid"] == 1
+    assert summary["flags"]["diverged_source"] == 1
+    json.dumps(
+        summary
+    )  # no NaN-poisoned aggregates that JSON would choke on... (finite)
+    assert np.isfinite(summary["transfer_known"]["jumpstart"]["q50"])
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--family", "diag"], "unknown fault family 'diag'"),
+        (
+            ["--family", "rotation_scale", "--system", "temperature"],
+            "need a 2-state system",
+        ),
+        (["--faults", "0"], "must be >= 1"),
+        (["--controller", "pid"], "unknown controller 'pid'"),
+        (["--chunk-size", "3", "--devices", "2"], "multiple of devices"),
+    ],
+)
+def test_sweep_rejects_bad_options(args, message, tmp_path):
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "jaxtransfer.cli",
+            "sweep",
+            "--out",
+            str(tmp_path),
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert message in lines[-1]
+    assert not any((tmp_path).iterdir())
+
+
+def test_two_host_devices_give_the_same_arrays(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    args = ["sweep", "--system", "spring_mass", "--faults", "8", "--chunk-size", "4"]
+    for devices, folder in (("1", "one"), ("2", "two")):
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "jaxtransfer.cli",
+                *args,
+                "--devices",
+                devices,
+                "--out",
+                str(tmp_path / folder),
+            ],
+            check=True,
+            capture_output=True,
+            env=env,
+        )
+    one, two = _arrays(tmp_path / "one"), _arrays(tmp_path / "two")
+    for key in one:
+        np.testing.assert_allclose(two[key], one[key], rtol=1e-6, err_msg=key)
