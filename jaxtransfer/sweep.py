@@ -115,28 +115,23 @@ def _flatten_episodes(trajectories):
     )
 
 
+def _identify_source(env: Env, K_s: jax.Array, x0s: jax.Array):
+    """``(A_s_hat, B_s_hat, FitDiagnostics)`` from episodes of ``pi_s`` on ``P_s``."""
+    nominal = no_fault(env.system.state_dim)
+    runs = jax.vmap(lambda x0: rollout(env, linear_feedback, K_s, nominal, x0))(x0s)
+    return fit_linear_core(*_flatten_episodes(runs), env.dt)
+
+
+_identify_source_jit = jax.jit(_identify_source, static_argnums=0)
+
+
 def _lqr_context(env: Env, config: SweepConfig) -> dict:
     """Everything shared by all faults: the source gain and the identified source model."""
     A_s, B_s = linearize(env.system)
     K_s, _, _ = lqr(A_s, B_s, env.Q, env.R)
     x0s = initial_states(env, env.eval_episodes, config.seed)
-    source_runs = jax.vmap(
-        lambda x0: rollout(
-            env, linear_feedback, K_s, no_fault(env.system.state_dim), x0
-        )
-    )(x0s[: config.source_episodes])
-    A_s_hat, B_s_hat, source_fit = fit_linear_core(
-        *_flatten_episodes(source_runs), env.dt
-    )
-    return dict(
-        A_s=A_s,
-        B_s=B_s,
-        K_s=K_s,
-        x0s=x0s,
-        A_s_hat=A_s_hat,
-        B_s_hat=B_s_hat,
-        source_rank=source_fit.rank,
-    )
+    A_s_hat, B_s_hat, _ = _identify_source_jit(env, K_s, x0s[: config.source_episodes])
+    return dict(A_s=A_s, B_s=B_s, K_s=K_s, x0s=x0s, A_s_hat=A_s_hat, B_s_hat=B_s_hat)
 
 
 LQR_POLICIES = (

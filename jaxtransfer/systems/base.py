@@ -7,6 +7,7 @@ nominal (source) system is the identity fault. Physical parameters and faults ar
 """
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -95,6 +96,11 @@ def linearize(
     fault = no_fault(system.state_dim) if fault is None else fault
     x = jnp.zeros(system.state_dim, jnp.float32) if x is None else x
     u = jnp.zeros(system.action_dim, jnp.float32) if u is None else u
+    return _jacobians(system, params, fault, x, u)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _jacobians(system, params, fault, x, u):
     field = lambda x, u: vector_field(system, params, fault, x, u)  # noqa: E731
     return jax.jacfwd(field, argnums=(0, 1))(x, u)
 
