@@ -32,6 +32,17 @@ class Trajectory(NamedTuple):
     valid: jax.Array
 
 
+def _transition(env, policy, policy_params, params, fault, clip, state, done):
+    """One masked step: ``(next_state, done', u, reward, valid)``; frozen once done."""
+    u = policy(policy_params, state.x)
+    if clip:
+        u = jnp.clip(u, -env.action_limit, env.action_limit)
+    next_state, reward, terminated = step(env, params, fault, state, u)
+    next_state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state, next_state)
+    valid = ~done
+    return next_state, done | terminated, u, jnp.where(valid, reward, 0.0), valid
+
+
 def rollout(
     env: Env,
     policy: Policy,
@@ -51,14 +62,10 @@ def rollout(
 
     def one_step(carry, _):
         state, done = carry
-        u = policy(policy_params, state.x)
-        if clip:
-            u = jnp.clip(u, -env.action_limit, env.action_limit)
-        next_state, reward, terminated = step(env, params, fault, state, u)
-        next_state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state, next_state)
-        valid = ~done
-        out = (state.x, u, next_state.x, jnp.where(valid, reward, 0.0), valid)
-        return (next_state, done | terminated), out
+        next_state, done_next, u, reward, valid = _transition(
+            env, policy, policy_params, params, fault, clip, state, done
+        )
+        return (next_state, done_next), (state.x, u, next_state.x, reward, valid)
 
     init = (reset(env, x0), jnp.zeros((), bool))
     _, (x, u, x_next, reward, valid) = jax.lax.scan(
@@ -72,6 +79,37 @@ def diverged(env: Env, trajectory: Trajectory) -> jax.Array:
     return jnp.any(jnp.abs(trajectory.x_next) >= env.state_bound)
 
 
+def episode_return(
+    env: Env,
+    policy: Policy,
+    policy_params: PolicyParams,
+    fault: Fault,
+    x0: jax.Array,
+    params: Params | None = None,
+    *,
+    clip: bool = True,
+) -> tuple[jax.Array, jax.Array]:
+    """``(return, diverged)`` of one episode, accumulated in the scan's carry.
+
+    The same episode as :func:`rollout`, without materialising the ``(T, ...)``
+    trajectory: what evaluation over thousands of faults needs.
+    """
+    params = env.system.nominal_params if params is None else params
+
+    def one_step(carry, _):
+        state, done, total, hit = carry
+        next_state, done_next, _, reward, _ = _transition(
+            env, policy, policy_params, params, fault, clip, state, done
+        )
+        hit = hit | jnp.any(jnp.abs(next_state.x) >= env.state_bound)
+        return (next_state, done_next, total + reward, hit), None
+
+    false = jnp.zeros((), bool)
+    init = (reset(env, x0), false, jnp.zeros((), jnp.float32), false)
+    (_, _, total, hit), _ = jax.lax.scan(one_step, init, length=env.episode_length)
+    return total, hit
+
+
 def episode_returns(
     env: Env,
     policy: Policy,
@@ -83,12 +121,10 @@ def episode_returns(
     clip: bool = True,
 ) -> jax.Array:
     """Undiscounted returns ``(N,)`` of episodes from each of ``x0s: (N, n)``."""
-
-    def episode_return(x0):
-        traj = rollout(env, policy, policy_params, fault, x0, params, clip=clip)
-        return traj.reward.sum()
-
-    return jax.vmap(episode_return)(x0s)
+    run = lambda x0: episode_return(
+        env, policy, policy_params, fault, x0, params, clip=clip
+    )  # noqa: E731
+    return jax.vmap(run)(x0s)[0]
 
 
 evaluate = jax.jit(episode_returns, static_argnums=(0, 1), static_argnames=("clip",))

@@ -30,7 +30,7 @@ from jaxtransfer._linalg import matmul
 from jaxtransfer.control import linear_feedback, lqr
 from jaxtransfer.env import Env, initial_states
 from jaxtransfer.identify import fit_linear_core
-from jaxtransfer.rollout import rollout
+from jaxtransfer.rollout import episode_return, rollout
 from jaxtransfer.systems import Fault, linearize, make, no_fault
 from jaxtransfer.transform import mismatch_operator, transform_matrices
 
@@ -158,15 +158,9 @@ def lqr_fault(env: Env, config: SweepConfig, context: dict, fault: Fault) -> dic
     """
     A_s, B_s, K_s, x0s = context["A_s"], context["B_s"], context["K_s"], context["x0s"]
     A_t, B_t = matmul(fault.F_A, A_s), matmul(fault.F_B, B_s)
-    episodes = jax.vmap(  # over gains, then initial states
-        jax.vmap(
-            lambda K, x0: rollout(env, linear_feedback, K, fault, x0), in_axes=(None, 0)
-        ),
-        in_axes=(0, None),
+    buffer = jax.vmap(lambda x0: rollout(env, linear_feedback, K_s, fault, x0))(
+        x0s[: config.buffer_episodes]
     )
-
-    source = jax.tree.map(lambda a: a[0], episodes(K_s[None], x0s))
-    buffer = jax.tree.map(lambda a: a[: config.buffer_episodes], source)
     A_t_hat, B_t_hat, fit = fit_linear_core(*_flatten_episodes(buffer), env.dt)
 
     # Known and identified models side by side: one transform and one LQR solve each.
@@ -184,9 +178,13 @@ def lqr_fault(env: Env, config: SweepConfig, context: dict, fault: Fault) -> dic
     K_design = jnp.where(stabilising[:, None, None], K_design, 0.0)
 
     gains = jnp.concatenate([K_s[None], K_transfer, K_design])
-    runs = episodes(gains, x0s)  # (5, E, T, ...)
-    returns = runs.reward.sum(-1)
-    hit_bound = jnp.any(jnp.abs(runs.x_next) >= env.state_bound, axis=(-3, -2, -1))
+    evaluate_gain = lambda K, x0: episode_return(env, linear_feedback, K, fault, x0)  # noqa: E731
+    # (5 policies, E episodes); the source's buffer episodes are evaluated again here,
+    # which is cheaper than carrying their full trajectories through.
+    returns, hit_bound = jax.vmap(jax.vmap(evaluate_gain, (None, 0)), (0, None))(
+        gains, x0s
+    )
+    hit_bound = hit_bound.any(-1)
     out = {f"returns_{name}": returns[i] for i, name in enumerate(LQR_POLICIES)}
     out |= {f"diverged_{name}": hit_bound[i] for i, name in enumerate(LQR_POLICIES)}
     residual = jnp.linalg.norm(

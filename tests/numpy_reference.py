@@ -2,42 +2,45 @@
 
 Written from the facts file (authors_code_facts.md sections 1-2), not from
 jaxtransfer: the vector fields, the lagged trapezoid step with float32 state, the
-new-state reward, the angle wrap after the reward, and cartpole's termination.
+new-state reward, the angle wrap after the reward, and cartpole's termination. The
+fields take batches: ``x: (..., n)``, ``u: (..., 1)``, ``F_A, F_B: (..., n, n)``
+(the benchmarks reuse them as the NumPy baseline).
 """
 
 import numpy as np
 
 
+def _apply(F, v):
+    return np.einsum("...ij,...j->...i", F, v)
+
+
 def temperature_field(x, u, F_A, F_B, a=-0.1, b=1.0):
-    return F_A @ np.array([a * x[0]]) + F_B @ np.array([b * u[0]])
+    return _apply(F_A, a * x) + _apply(F_B, b * u)
 
 
 def spring_field(x, u, F_A, F_B, k=4.0, m=0.2, k_f=0.01):
-    A = np.array([[0.0, 1.0], [-k / m, -k_f / m]])
-    return F_A @ (A @ x) + F_B @ np.array([0.0, u[0] / m])
+    p, v = x[..., 0], x[..., 1]
+    drift = np.stack([v, -(k * p + k_f * v) / m], -1)
+    push = np.stack([np.zeros_like(p), u[..., 0] / m], -1)
+    return _apply(F_A, drift) + _apply(F_B, push)
 
 
 def pendulum_field(x, u, F_A, F_B, m=0.1, l=1.0, g=10.0, k_f=0.02):  # noqa: E741
-    th, om = x
-    ax = np.array([om, -(g / l) * np.sin(th) - k_f * om / (m * l**2)])
-    bu = np.array([0.0, u[0] / (m * l**2)])
-    return F_A @ ax + F_B @ bu
+    th, om = x[..., 0], x[..., 1]
+    drift = np.stack([om, -(g / l) * np.sin(th) - k_f * om / (m * l**2)], -1)
+    push = np.stack([np.zeros_like(th), u[..., 0] / (m * l**2)], -1)
+    return _apply(F_A, drift) + _apply(F_B, push)
 
 
 def cartpole_field(x, u, F_A, F_B, m_c=0.5, m_p=0.1, l=1.0, g=10.0, k_f=0.01):  # noqa: E741
-    th, om, _, v = x
+    th, om, v = x[..., 0], x[..., 1], x[..., 3]
     den = m_c + m_p - m_p * np.cos(th) ** 2
     num = m_p * np.sin(th) * (g * np.cos(th) - l * om**2)
-    dx_x = np.array(
-        [
-            om,
-            (g / l) * np.sin(th) - k_f * om / (m_p * l**2) + np.cos(th) / l * num / den,
-            v,
-            num / den,
-        ]
-    )
-    dx_u = np.array([0.0, np.cos(th) / l * u[0] / den, 0.0, u[0] / den])
-    return F_A @ dx_x + F_B @ dx_u
+    om_dot = (g / l) * np.sin(th) - k_f * om / (m_p * l**2) + np.cos(th) / l * num / den
+    drift = np.stack([om, om_dot, v, num / den], -1)
+    zero = np.zeros_like(th)
+    push = np.stack([zero, np.cos(th) / l * u[..., 0] / den, zero, u[..., 0] / den], -1)
+    return _apply(F_A, drift) + _apply(F_B, push)
 
 
 FIELDS = {
@@ -67,9 +70,7 @@ def paper_episode(name, x0, actions, F_A, F_B, dt=0.01):
         r = 1.0 if name == "cartpole" else -float(x @ Q[name] @ x)
         if name in ("pendulum", "cartpole"):
             x[0] = np.sign(x[0]) * (np.abs(x[0]) % (2 * np.pi))
-        done = name == "cartpole" and (
-            abs(x[0]) > 0.2095 or n >= 500 or abs(x[2]) > 2.4
-        )
+        done = name == "cartpole" and (abs(x[0]) > 0.2095 or n >= 500 or abs(x[2]) > 2.4)
         states.append(x.copy())
         rewards.append(r)
         dones.append(done)
