@@ -17,6 +17,7 @@ on every run and resume. The families:
 - a file: ``.npz`` with arrays ``F_A`` and ``F_B`` of shape ``(N, n, n)``.
 """
 
+import functools
 from pathlib import Path
 
 import jax
@@ -35,6 +36,7 @@ def _rotation_transposes(angle: jax.Array, scale: jax.Array) -> jax.Array:
     return rot_t * scale[:, None, None]
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1))
 def paper(system: System, num: int) -> Fault:
     """The paper's fault of ``system``, repeated: ``(num, n, n)``."""
     return jax.tree.map(
@@ -42,6 +44,7 @@ def paper(system: System, num: int) -> Fault:
     )
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def rotation_scale(num: int) -> Fault:
     """The authors' rotation-and-scale path from the identity, ``t = i/num``."""
     t = jnp.arange(num, dtype=jnp.float32) / num
@@ -51,6 +54,7 @@ def rotation_scale(num: int) -> Fault:
     )
 
 
+@functools.partial(jax.jit, static_argnums=1)
 def rotation_scale_random(key: jax.Array, num: int) -> Fault:
     """Random rotations and scales (ranges in the module docstring): ``(num, 2, 2)``."""
     k_ta, k_sa, k_tb, k_sb = jax.random.split(key, 4)
@@ -61,14 +65,14 @@ def rotation_scale_random(key: jax.Array, num: int) -> Fault:
     )
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
 def diagonal(key: jax.Array, num: int, state_dim: int) -> Fault:
     """Diagonal drift and actuator faults (distribution in the module docstring)."""
-    k_a, k_sign, k_gain, k_loss = jax.random.split(key, 4)
-    shape = (num, state_dim)
-    a = jax.random.uniform(k_a, shape, minval=0.5, maxval=1.5)
-    sign = jnp.where(jax.random.bernoulli(k_sign, 0.5, shape), -1.0, 1.0)
-    gain = jax.random.uniform(k_gain, shape, minval=0.1, maxval=1.0)
-    gain = jnp.where(jax.random.bernoulli(k_loss, 0.02, shape), 0.0, gain)
+    # One draw of uniforms (one threefry call compiles ~4x faster than four).
+    u_a, u_sign, u_gain, u_loss = jax.random.uniform(key, (4, num, state_dim))
+    a = 0.5 + u_a
+    sign = jnp.where(u_sign < 0.5, -1.0, 1.0)
+    gain = jnp.where(u_loss < 0.02, 0.0, 0.1 + 0.9 * u_gain)
     eye = jnp.eye(state_dim)[None]
     return Fault(F_A=a[:, :, None] * eye, F_B=(sign * gain)[:, :, None] * eye)
 
@@ -135,6 +139,7 @@ def sample(family: str, system: System, num: int, seed: int = 0) -> Fault:
     return diagonal(key, num, system.state_dim)
 
 
+@jax.jit
 def magnitude(faults: Fault) -> jax.Array:
     """``||F_A - I||_F + ||F_B - I||_F`` per fault: ``(N,)``."""
     eye = jnp.eye(faults.F_A.shape[-1])

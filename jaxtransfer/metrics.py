@@ -16,15 +16,19 @@ the mean evaluation return on the target:
   ``inf``) when the curve never does.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
 
+@jax.jit
 def jumpstart(J_transfer: jax.Array, J_source: jax.Array) -> jax.Array:
     """``J(pi_t; P_t) - J(pi_s; P_t)``, elementwise."""
     return J_transfer - J_source
 
 
+@jax.jit
 def normalised_jumpstart(
     J_transfer: jax.Array, J_source: jax.Array, J_oracle: jax.Array, tol: float = 1e-6
 ) -> jax.Array:
@@ -37,6 +41,7 @@ def normalised_jumpstart(
     )
 
 
+@jax.jit
 def positive_transfer_rate(
     J_transfer: jax.Array, J_source: jax.Array, tol: float = 1e-6
 ) -> jax.Array:
@@ -45,6 +50,7 @@ def positive_transfer_rate(
     return jnp.mean(gain > tol * (1.0 + jnp.abs(J_source)))
 
 
+@jax.jit
 def asymptotic_improvement(
     final_with: jax.Array, final_without: jax.Array
 ) -> jax.Array:
@@ -52,6 +58,7 @@ def asymptotic_improvement(
     return final_with - final_without
 
 
+@functools.partial(jax.jit, static_argnames="fraction")
 def time_to_threshold(
     curve: jax.Array,
     steps: jax.Array,

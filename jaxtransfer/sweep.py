@@ -19,6 +19,7 @@ import time
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -201,8 +202,38 @@ def lqr_fault(env: Env, config: SweepConfig, context: dict, fault: Fault) -> dic
     return out
 
 
-EVALUATORS: dict[str, tuple[Callable, Callable]] = {"lqr": (_lqr_context, lqr_fault)}
-"""``controller -> (context(env, config), per_fault(env, config, context, fault))``."""
+class Evaluator(NamedTuple):
+    """A controller's sweep: ``context(env, config)`` once per sweep, then
+    ``per_fault(env, config, context, fault)`` vmapped over faults. ``per_fault`` may
+    read only the config fields named in ``static_fields`` (they key its compile cache).
+    """
+
+    context: Callable
+    per_fault: Callable
+    static_fields: tuple[str, ...]
+
+
+EVALUATORS: dict[str, Evaluator] = {
+    "lqr": Evaluator(_lqr_context, lqr_fault, ("buffer_episodes",)),
+}
+
+_COMPILED: dict[tuple, Callable] = {}
+
+
+def chunk_evaluator(env: Env, config: SweepConfig) -> Callable:
+    """``jit(vmap(per_fault))`` for ``config``'s controller, compiled once per setting."""
+    evaluator = EVALUATORS[config.controller]
+    key = (
+        config.controller,
+        env,
+        *(getattr(config, f) for f in evaluator.static_fields),
+    )
+    if key not in _COMPILED:
+        per_fault = lambda context, fault: evaluator.per_fault(
+            env, config, context, fault
+        )  # noqa: E731
+        _COMPILED[key] = jax.jit(jax.vmap(per_fault, in_axes=(None, 0)))
+    return _COMPILED[key]
 
 
 # --------------------------------------------------------------------------------------
@@ -281,13 +312,12 @@ def run_sweep(config: SweepConfig, out: Path, verbose: bool = True) -> dict:
     faults = fault_families.sample(
         config.family, env.system, config.faults, config.seed
     )
+    magnitude = np.asarray(fault_families.magnitude(faults))
+    faults = jax.tree.map(np.asarray, faults)  # chunks are sliced and padded host-side
     total = faults.F_A.shape[0]
     folder = Path(out) / config.system / config.controller
-    context_fn, per_fault = EVALUATORS[config.controller]
+    evaluate_chunk = chunk_evaluator(env, config)
     context = None
-    evaluate_chunk = jax.jit(
-        jax.vmap(lambda c, f: per_fault(env, config, c, f), in_axes=(None, 0))
-    )
     size = config.chunk_size
     n_chunks = -(-total // size)
     t0 = time.perf_counter()
@@ -308,12 +338,9 @@ def run_sweep(config: SweepConfig, out: Path, verbose: bool = True) -> dict:
             chunks.append(_load_chunk(path, meta))
         else:
             if context is None:
-                context = context_fn(env, config)
+                context = EVALUATORS[config.controller].context(env, config)
             padded = jax.tree.map(
-                lambda a: jnp.concatenate(
-                    [a, jnp.broadcast_to(a[-1:], (size - count, *a.shape[1:]))]
-                ),
-                chunk,
+                lambda a: np.concatenate([a, np.repeat(a[-1:], size - count, 0)]), chunk
             )
             result = evaluate_chunk(context, _sharded(padded, config.devices))
             arrays = {k: np.asarray(v)[:count] for k, v in result.items()}
@@ -330,7 +357,7 @@ def run_sweep(config: SweepConfig, out: Path, verbose: bool = True) -> dict:
             )
     arrays = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
     arrays["F_A"], arrays["F_B"] = np.asarray(faults.F_A), np.asarray(faults.F_B)
-    arrays["fault_magnitude"] = np.asarray(fault_families.magnitude(faults))
+    arrays["fault_magnitude"] = magnitude
     np.savez(folder / "arrays.npz", **arrays)
     summary = summarise(arrays) | {
         "config": dataclasses.asdict(config),
