@@ -123,7 +123,7 @@ def jax_sweep(name, faults, chunk, out, devices=1):
         devices=devices,
     )
     start = time.perf_counter()
-    run_sweep(config, out, verbose=False)
+    run_sweep(config, out, progress_fn=None)
     return time.perf_counter() - start, config
 
 
@@ -180,8 +180,8 @@ def scaling(args):
                 "from jaxtransfer.sweep import SweepConfig, run_sweep;"
                 f"c=SweepConfig(system='spring_mass', controller='lqr', family='diagonal',"
                 f" faults={faults}, chunk_size={min(faults, 1024)}, devices={devices});"
-                "d=tempfile.mkdtemp();run_sweep(c, pathlib.Path(d)/'a', verbose=False);"
-                "t=time.perf_counter();run_sweep(c, pathlib.Path(d)/'b', verbose=False);"
+                "d=tempfile.mkdtemp();run_sweep(c, pathlib.Path(d)/'a', progress_fn=None);"
+                "t=time.perf_counter();run_sweep(c, pathlib.Path(d)/'b', progress_fn=None);"
                 "print(time.perf_counter()-t)"
             )
             out = subprocess.run(

@@ -285,10 +285,10 @@ def _sharded(tree, devices: int):
     return jax.device_put(tree, sharding)
 
 
-def _progress(
-    label: str, done: int, total: int, faults_done: int, faults: int, t0: float
-):
-    elapsed = time.perf_counter() - t0
+def print_progress(
+    label: str, done: int, total: int, faults_done: int, faults: int, elapsed: float
+) -> None:
+    """The default ``progress_fn``: one line per finished chunk, with an ETA."""
     eta = elapsed / max(done, 1) * (total - done)
     line = (
         f"[{label}] chunk {done}/{total} ({faults_done}/{faults} faults) "
@@ -302,11 +302,15 @@ def _progress(
         print(line, file=sys.stderr, flush=True)
 
 
-def run_sweep(config: SweepConfig, out: Path, verbose: bool = True) -> dict:
+def run_sweep(
+    config: SweepConfig, out: Path, progress_fn: Callable | None = print_progress
+) -> dict:
     """Run (or resume) one sweep; returns its summary and writes arrays and summary.
 
     Files under ``out/<system>/<controller>/``: ``chunks/chunk_#####.npz`` (one per
     chunk, written atomically), then ``arrays.npz`` (all faults) and ``summary.json``.
+    ``progress_fn(label, chunks_done, chunks, faults_done, faults, elapsed_s)`` is
+    called after each chunk (``None``: silent).
     """
     env = make(config.system, config.preset)
     faults = fault_families.sample(
@@ -346,14 +350,14 @@ def run_sweep(config: SweepConfig, out: Path, verbose: bool = True) -> dict:
             arrays = {k: np.asarray(v)[:count] for k, v in result.items()}
             _save_chunk(path, arrays, meta)
             chunks.append(arrays)
-        if verbose:
-            _progress(
+        if progress_fn is not None:
+            progress_fn(
                 f"{config.system}/{config.controller}",
                 i + 1,
                 n_chunks,
                 min((i + 1) * size, total),
                 total,
-                t0,
+                time.perf_counter() - t0,
             )
     arrays = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
     arrays["F_A"], arrays["F_B"] = np.asarray(faults.F_A), np.asarray(faults.F_B)

@@ -2,16 +2,13 @@
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
 from jaxtransfer import faults, metrics
-from jaxtransfer.cli import main
 from jaxtransfer.sweep import ChunkError, SweepConfig, run_sweep
 from jaxtransfer.systems import make
 
@@ -102,37 +99,25 @@ def _arrays(folder):
 
 def test_interrupted_sweep_resumes_to_the_same_arrays(tmp_path):
     reference = tmp_path / "reference"
-    run_sweep(_config(), reference, verbose=False)
+    run_sweep(_config(), reference, progress_fn=None)
+
+    def interrupt_after_first_chunk(label, done, *_):
+        if done == 1:
+            raise KeyboardInterrupt  # Ctrl-C right after chunk 0 was written
 
     resumed = tmp_path / "resumed"
-    args = [
-        "sweep",
-        "--system",
-        "spring_mass",
-        "--faults",
-        "12",
-        "--chunk-size",
-        "4",
-        "--out",
-        str(resumed),
-    ]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "jaxtransfer.cli", *args],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    first = resumed / "spring_mass" / "lqr" / "chunks" / "chunk_00000.npz"
-    deadline = time.time() + 240
-    while not first.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert first.exists()
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(_config(), resumed, progress_fn=interrupt_after_first_chunk)
+    chunks = resumed / "spring_mass" / "lqr" / "chunks"
+    assert sorted(p.name for p in chunks.iterdir()) == ["chunk_00000.npz"]
     assert not (resumed / "spring_mass" / "lqr" / "arrays.npz").exists()
-    written = sorted(os.listdir(first.parent))
-    assert all(not name.endswith(".tmp.npz") or True for name in written)
+    (chunks / "chunk_00001abc.tmp.npz").write_bytes(b"half-written by a killed run")
 
-    assert main(args) == 0
+    computed = []
+    run_sweep(
+        _config(), resumed, progress_fn=lambda label, done, *_: computed.append(done)
+    )
+    assert computed == [1, 2, 3]
     ours, ref = _arrays(resumed), _arrays(reference)
     assert set(ours) == set(ref)
     for key in ref:
@@ -140,15 +125,15 @@ def test_interrupted_sweep_resumes_to_the_same_arrays(tmp_path):
 
 
 def test_corrupt_chunk_is_a_clear_error(tmp_path):
-    run_sweep(_config(faults=4), tmp_path, verbose=False)
+    run_sweep(_config(faults=4), tmp_path, progress_fn=None)
     chunk = tmp_path / "spring_mass" / "lqr" / "chunks" / "chunk_00000.npz"
     chunk.write_bytes(chunk.read_bytes()[:100])
     with pytest.raises(ChunkError, match="corrupt.*delete it"):
-        run_sweep(_config(faults=4), tmp_path, verbose=False)
+        run_sweep(_config(faults=4), tmp_path, progress_fn=None)
     chunk.unlink()
-    run_sweep(_config(faults=4, seed=1), tmp_path, verbose=False)
+    run_sweep(_config(faults=4, seed=1), tmp_path, progress_fn=None)
     with pytest.raises(ChunkError, match="different sweep"):
-        run_sweep(_config(faults=4), tmp_path, verbose=False)
+        run_sweep(_config(faults=4), tmp_path, progress_fn=None)
 
 
 def test_unstable_and_uncontrollable_faults_give_finite_flagged_results(tmp_path):
@@ -157,7 +142,7 @@ def test_unstable_and_uncontrollable_faults_give_finite_flagged_results(tmp_path
     path = tmp_path / "faults.npz"
     np.savez(path, F_A=F_A, F_B=F_B)
     summary = run_sweep(
-        _config(family=str(path), faults=2, chunk_size=2), tmp_path, verbose=False
+        _config(family=str(path), faults=2, chunk_size=2), tmp_path, progress_fn=None
     )
     arrays = _arrays(tmp_path)
     for key, value in arrays.items():
