@@ -189,8 +189,10 @@ def sweep(args: argparse.Namespace, command: str) -> None:
     table = summary_table(out)
     write_atomic(
         out / "README.md",
-        f"# Sweep: {args.family}\n\nCommand: `{command}`; commit {git_commit()}; "
-        f"{jax.device_count()} {jax.default_backend()} device(s).\n\n{table}",
+        f"# Sweep: {args.family}\n\nCommand: `{command}` (preset {args.preset}, seed "
+        f"{args.seed}); commit {git_commit()}; {jax.device_count()} "
+        f"{jax.default_backend()} device(s). Regenerate the figures with "
+        f"`jaxtransfer plot {out}`.\n\n{table}",
     )
     print(table)
 
