@@ -6,6 +6,7 @@ redraws a sweep's figures from its saved arrays.
 """
 
 import argparse
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -64,6 +65,19 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         help="seed of the evaluation initial states (default 0)",
+    )
+    reproduce.add_argument(
+        "--seeds",
+        type=_positive,
+        default=5,
+        help="training seeds of the RL tables, run in one vmapped call (default 5)",
+    )
+    reproduce.add_argument(
+        "--budget-scale",
+        type=_fraction,
+        default=0.25,
+        help="fraction of the authors' PPO step budgets for the RL tables (default "
+        "0.25, a few minutes; 1.0 is the paper's budget, ~16 min on 2 CPU cores)",
     )
     reproduce.add_argument(
         "--out",
@@ -145,6 +159,13 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _fraction(value: str) -> float:
+    number = float(value)
+    if not 0 < number <= 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {number}")
+    return number
+
+
 def _positive(value: str) -> int:
     number = int(value)
     if number < 1:
@@ -160,10 +181,10 @@ def sweep(args: argparse.Namespace, command: str) -> None:
     from jaxtransfer.tables.common import git_commit, write_atomic
 
     if args.devices > 1:
-        try:  # host devices on CPU; must precede any JAX operation in this process
+        # Host devices on CPU; this must precede any JAX operation in the process.
+        # If one already ran, the sweep itself reports too few devices.
+        with contextlib.suppress(RuntimeError):
             jax.config.update("jax_num_cpu_devices", args.devices)
-        except RuntimeError:
-            pass  # already initialised: the sweep reports too few devices, if so
     family = Path(args.family).stem if args.family.endswith(".npz") else args.family
     out = args.out if args.out is not None else Path("results") / "sweeps" / family
     configs = [
@@ -198,16 +219,31 @@ def sweep(args: argparse.Namespace, command: str) -> None:
 
 
 def reproduce(args: argparse.Namespace, command: str) -> None:
-    from jaxtransfer.tables import TABLES
+    from jaxtransfer.tables import CLASSICAL
     from jaxtransfer.tables.common import git_commit, write_table
 
     out = args.out if args.out is not None else Path("results") / args.preset
     for name in args.tables:
-        fn, paper, title = TABLES[name]
         start = time.perf_counter()
         print(
             f"[{name}] {', '.join(args.systems)} ({args.preset} preset) ...", flush=True
         )
+        if name == "rl":
+            from jaxtransfer.tables.rl import write_rl_tables
+
+            write_rl_tables(
+                out,
+                args.preset,
+                args.seed,
+                args.systems,
+                seeds=args.seeds,
+                budget_scale=args.budget_scale,
+                command=command,
+            )
+            for variant in ("known", "identified"):
+                print((out / f"rl_{variant}.md").read_text())
+            continue
+        fn, paper, title = CLASSICAL[name]
         result = fn(preset=args.preset, seed=args.seed, systems=args.systems)
         result.update(commit=git_commit(), command=command)
         result["wall_time_s"] = round(time.perf_counter() - start, 2)

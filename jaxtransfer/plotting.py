@@ -28,7 +28,11 @@ def _mean_band(ax, steps, curves, label, color):
     steps, curves = steps[seen], curves[:, seen]
     ax.plot(steps, np.nanmean(curves, axis=0), color=color, label=label)
     ax.fill_between(
-        steps, np.nanmin(curves, axis=0), np.nanmax(curves, axis=0), color=color, alpha=0.2
+        steps,
+        np.nanmin(curves, axis=0),
+        np.nanmax(curves, axis=0),
+        color=color,
+        alpha=0.2,
     )
 
 
@@ -63,7 +67,9 @@ def plot_learning_curves(npz_path, png_path, variant: str = "known") -> None:
         steps = get("timesteps").astype(np.float64)
         fault_step = steps[-1]
         _mean_band(ax, steps, get("source"), r"$\pi_s$ on $P_s$", "tab:blue")
-        ax.axvline(fault_step, color="black", linestyle="--", linewidth=1, label="fault")
+        ax.axvline(
+            fault_step, color="black", linestyle="--", linewidth=1, label="fault"
+        )
         for name, label, color in _FINE_TUNES:
             curves = get(name.format(variant=variant))
             _mean_band(ax, fault_step + steps, curves, label, color)

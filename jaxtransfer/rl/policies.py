@@ -43,7 +43,7 @@ class PolicyParams:
 
 
 class MLP(nn.Module):
-    """Tanh MLP with orthogonal kernels (gain ``sqrt(2)``; ``head_scale`` on the output).
+    """Tanh MLP, orthogonal kernels: gain ``sqrt(2)``, ``head_scale`` on the output.
 
     Attributes:
         hidden_sizes: widths of the hidden layers.
@@ -58,9 +58,7 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for size in self.hidden_sizes:
-            dense = nn.Dense(
-                size, kernel_init=nn.initializers.orthogonal(np.sqrt(2.0))
-            )
+            dense = nn.Dense(size, kernel_init=nn.initializers.orthogonal(np.sqrt(2.0)))
             x = nn.tanh(dense(x))
         head = nn.Dense(
             self.out_dim, kernel_init=nn.initializers.orthogonal(self.head_scale)
@@ -113,7 +111,11 @@ def make_networks(
 
     def mean(params: PolicyParams, x: jax.Array) -> jax.Array:
         a = actor.apply(params.actor, x)
-        return matvec(params.transform.S, x) + matvec(params.transform.M, a)
+        S, M = (
+            jnp.broadcast_to(W, x.shape[:-1] + W.shape)
+            for W in (params.transform.S, params.transform.M)
+        )
+        return matvec(S, x) + matvec(M, a)
 
     def value(params: PolicyParams, x: jax.Array) -> jax.Array:
         return critic.apply(params.critic, x)[..., 0]
@@ -121,8 +123,15 @@ def make_networks(
     return Networks(init=init, mean=mean, value=value)
 
 
-def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
-    """Log-density of ``action: (..., m)`` under ``N(mean, exp(log_std)^2)``: ``(...)``."""
+def gaussian_log_prob(
+    mean: jax.Array, log_std: jax.Array, action: jax.Array
+) -> jax.Array:
+    """Log-density of ``action`` under ``N(mean, exp(log_std)^2)``: ``(...)``.
+
+    Args:
+        mean: ``(..., m)``. log_std: ``(m,)``. action: ``(..., m)``.
+    """
+    log_std = jnp.broadcast_to(log_std, action.shape)
     z = (action - mean) * jnp.exp(-log_std)
     return jnp.sum(-0.5 * z**2 - log_std - 0.5 * np.log(2.0 * np.pi), axis=-1)
 

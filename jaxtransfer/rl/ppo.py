@@ -164,7 +164,9 @@ class PPOConfig:
         if not math.isfinite(self.log_std_init):
             raise ValueError(f"log_std_init must be finite, got {self.log_std_init!r}")
         sizes = tuple(self.hidden_sizes)
-        if not sizes or any(not isinstance(s, int | np.integer) or s < 1 for s in sizes):
+        if not sizes or any(
+            not isinstance(s, int | np.integer) or s < 1 for s in sizes
+        ):
             raise ValueError(
                 f"hidden_sizes must be a non-empty tuple of positive integers, got "
                 f"{self.hidden_sizes!r}"
@@ -216,7 +218,9 @@ def sb3_config(
     if system not in SB3_BUDGETS:
         raise ValueError(f"system must be one of {tuple(SB3_BUDGETS)}, got {system!r}")
     if not (math.isfinite(budget_scale) and budget_scale > 0):
-        raise ValueError(f"budget_scale must be a positive number, got {budget_scale!r}")
+        raise ValueError(
+            f"budget_scale must be a positive number, got {budget_scale!r}"
+        )
     budget = dict(SB3_BUDGETS[system])
     budget["total_timesteps"] = max(1, round(budget["total_timesteps"] * budget_scale))
     return PPOConfig(system=system, preset=preset, **{**budget, **overrides})
@@ -327,9 +331,10 @@ def compute_gae(
 ) -> tuple[jax.Array, jax.Array]:
     r"""Generalised advantage estimates over a rollout that may span episodes.
 
-    .. math::  \delta_t = r_t + \gamma (1 - \mathrm{term}_t) V(x'_t) - V(x_t), \quad
-               A_t = \delta_t + \gamma \lambda (1 - \mathrm{term}_t)(1 - \mathrm{trunc}_t)
-               A_{t+1},
+    .. math::  \delta_t = r_t + \gamma (1 - \mathrm{term}_t) V(x'_t) - V(x_t),
+
+    .. math::  A_t = \delta_t + \gamma \lambda (1 - \mathrm{term}_t)
+               (1 - \mathrm{trunc}_t) A_{t+1},
 
     with ``A_T = 0``: a truncated step still bootstraps from ``V(x'_t)``, the value of
     its true successor, but neither end carries the trace across episodes.
@@ -515,7 +520,10 @@ def make_train(
             params, opt_state = carry
             grad_fn = jax.value_and_grad(minibatch_loss, has_aux=True)
             (_, info), grads = grad_fn(params, batch)
-            updates, opt_state = tx.update(grads, opt_state, params)
+            # optax's Adam bias correction computes float ** int32 (the step count),
+            # which the test suite's strict dtype promotion would reject.
+            with jax.numpy_dtype_promotion("standard"):
+                updates, opt_state = tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state), info
 
         def update(runner: RunnerState, _):
@@ -555,7 +563,7 @@ def make_train(
                 jax.random.split(key_epochs, config.n_epochs),
             )
             filled = jnp.arange(EPISODE_WINDOW) < stats.count
-            window = jnp.maximum(jnp.minimum(stats.count, EPISODE_WINDOW), 1)
+            window = jnp.clip(stats.count, 1, EPISODE_WINDOW).astype(jnp.float32)
             ep_rew_mean = jnp.where(
                 stats.count > 0,
                 jnp.sum(jnp.where(filled, stats.returns, 0.0)) / window,

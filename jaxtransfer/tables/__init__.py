@@ -1,12 +1,20 @@
-"""Reproductions of the paper's tables; each writes ``results/<preset>/<table>.{json,md}``."""
+"""Reproductions of the paper's tables; each writes ``results/<preset>/<table>.{json,md}``.
+
+``CLASSICAL`` tables (one evaluation per cell, ``(preset, seed, systems) -> result``)
+are written by :func:`~jaxtransfer.tables.common.write_table`; the ``rl`` tables (II(a)
+and II(b), trained over several seeds) by :func:`~jaxtransfer.tables.rl.write_rl_tables`.
+"""
 
 from jaxtransfer.tables import paper_values
 from jaxtransfer.tables.lqr import lqr_table
 
-TABLES = {
+CLASSICAL = {
     "lqr": (lqr_table, paper_values.LQR, "Table I(a): LQR"),
 }
 """``name -> (table function, paper values, title)``; the function takes
 ``(preset, seed, systems)`` and returns ``{"systems": {system: {row: cell}}, ...}``."""
 
-__all__ = ["TABLES", "lqr_table", "paper_values"]
+TABLES = (*CLASSICAL, "rl")
+"""Every table ``jaxtransfer reproduce --tables`` accepts."""
+
+__all__ = ["CLASSICAL", "TABLES", "lqr_table", "paper_values"]

@@ -25,7 +25,6 @@ evaluation initial states. A cell reports the mean over seeds of each seed's
 """
 
 import dataclasses
-import functools
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -111,7 +110,10 @@ def identify_transform(
     Raises:
         ValueError: for a non-positive episode count.
     """
-    for name, value in (("source_episodes", source_episodes), ("target_episodes", target_episodes)):
+    for name, value in (
+        ("source_episodes", source_episodes),
+        ("target_episodes", target_episodes),
+    ):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
@@ -119,7 +121,9 @@ def identify_transform(
         x0s = initial_states(env, episodes, seed)
 
         def buffers(params):
-            traj = jax.vmap(lambda x0: rollout(env, networks.mean, params, fault, x0))(x0s)
+            traj = jax.vmap(lambda x0: rollout(env, networks.mean, params, fault, x0))(
+                x0s
+            )
             flat = lambda a: a.reshape(-1, *a.shape[2:])
             return jax.tree.map(flat, traj)
 
@@ -130,7 +134,9 @@ def identify_transform(
     A_t, B_t, fit_t = fit(env.system.paper_fault, target_episodes)
     fault = estimate_fault(A_s, B_s, A_t, B_t)
     transform = transform_from_fault(A_s, B_s, fault.F_A, fault.F_B)
-    as_list = lambda tree: jax.tree.map(lambda a: np.asarray(a).tolist(), tree._asdict())
+    as_list = lambda tree: jax.tree.map(
+        lambda a: np.asarray(a).tolist(), tree._asdict()
+    )
     details = {
         "source_episodes": source_episodes,
         "target_episodes": target_episodes,
@@ -179,7 +185,9 @@ def rl_system(
     x0s = initial_states(env, env.eval_episodes, seed)
     evaluate = jax.jit(
         jax.vmap(
-            lambda params, fault: episode_returns(env, networks.mean, params, fault, x0s),
+            lambda params, fault: episode_returns(
+                env, networks.mean, params, fault, x0s
+            ),
             in_axes=(0, None),
         )
     )
@@ -188,7 +196,9 @@ def rl_system(
     tune_keys = _seed_keys(root, 2, seeds)
 
     source = train_frozen(
-        _seed_keys(root, 1, seeds), source_fault, jax.vmap(networks.init)(_seed_keys(root, 0, seeds))
+        _seed_keys(root, 1, seeds),
+        source_fault,
+        jax.vmap(networks.init)(_seed_keys(root, 0, seeds)),
     )
     star = train_frozen(tune_keys, target_fault, source.params)
     shared = {
@@ -310,27 +320,13 @@ def rl_tables(
             "seeds": seeds,
             "budget_scale": budget_scale,
             "systems": {system: result[variant] for system, result in results.items()},
-            "details": {system: result["details"] for system, result in results.items()},
+            "details": {
+                system: result["details"] for system, result in results.items()
+            },
         }
         for variant in VARIANTS
     )
     return tables
-
-
-@functools.lru_cache(maxsize=1)
-def _cached_tables(preset: str, seed: int, systems: tuple[str, ...]) -> tuple[dict, dict]:
-    return rl_tables(preset, seed, systems)
-
-
-def rl_known_table(preset: str = "paper", seed: int = 0, systems=NAMES) -> dict:
-    """Table II(a) with the ``(preset, seed, systems)`` signature of ``TABLES``; shares
-    its training with :func:`rl_identified_table` (full budget, 5 seeds)."""
-    return _cached_tables(preset, seed, tuple(systems))[0]
-
-
-def rl_identified_table(preset: str = "paper", seed: int = 0, systems=NAMES) -> dict:
-    """Table II(b), as :func:`rl_known_table`."""
-    return _cached_tables(preset, seed, tuple(systems))[1]
 
 
 def rl_markdown(result: dict, paper: dict, title: str) -> str:
@@ -339,8 +335,9 @@ def rl_markdown(result: dict, paper: dict, title: str) -> str:
     lines = [
         f"# {title}",
         "",
-        f"Preset `{result['preset']}`, seed {result['seed']}, {result['seeds']} training "
-        f"seeds, budget scale {result['budget_scale']}, commit "
+        f"Preset `{result['preset']}`, seed {result['seed']}, "
+        f"{result['seeds']} training seeds, budget scale {result['budget_scale']}, "
+        "commit "
         f"{result.get('commit', 'unknown')}. Each cell: ours, mean over seeds of the "
         "10-episode mean ± std across seeds [mean within-seed episode std] / paper "
         "(one seed, mean ± std over episodes).",
@@ -364,10 +361,18 @@ def rl_markdown(result: dict, paper: dict, title: str) -> str:
     lines.append("")
     for system in systems:
         for row in ROWS:
-            values = ", ".join(f"{v:.2f}" for v in result["systems"][system][row]["seed_means"])
+            values = ", ".join(
+                f"{v:.2f}" for v in result["systems"][system][row]["seed_means"]
+            )
             lines.append(f"- {system} {row}: {values}")
     lines += ["", f"Command: `{result.get('command', '')}`", ""]
     return "\n".join(lines)
+
+
+FIGURES = {
+    "known": "learning_curves.png",
+    "identified": "learning_curves_identified.png",
+}
 
 
 def write_rl_tables(
@@ -383,8 +388,8 @@ def write_rl_tables(
     progress: Callable[[str], None] | None = print,
 ) -> tuple[dict, dict]:
     """Run :func:`rl_tables` and write ``rl_{known,identified}.{json,md}``, the curves
-    ``rl_learning_curves.npz`` and (with ``plot``) ``rl_learning_curves_{variant}.png``
-    into ``out_dir``."""
+    ``rl_learning_curves.npz`` and (with ``plot``) the figures ``learning_curves.png``
+    (known fault) and ``learning_curves_identified.png`` into ``out_dir``."""
     out_dir = Path(out_dir)
     start = time.perf_counter()
     tables = rl_tables(
@@ -401,12 +406,16 @@ def write_rl_tables(
         result.update(commit=git_commit(), command=command, wall_time_s=wall)
         name = f"rl_{variant}"
         write_atomic(out_dir / f"{name}.json", json.dumps(result, indent=1) + "\n")
-        write_atomic(out_dir / f"{name}.md", rl_markdown(result, PAPER[variant], TITLES[variant]))
+        write_atomic(
+            out_dir / f"{name}.md", rl_markdown(result, PAPER[variant], TITLES[variant])
+        )
     if plot:
         from jaxtransfer.plotting import plot_learning_curves
 
         for variant in VARIANTS:
             plot_learning_curves(
-                out_dir / CURVES_FILE, out_dir / f"rl_learning_curves_{variant}.png", variant
+                out_dir / CURVES_FILE,
+                out_dir / FIGURES[variant],
+                variant,
             )
     return tables
