@@ -9,14 +9,15 @@ From the current state it solves, over ``T`` stages,
            \quad |u_t| \le u_{max}.
 
 As in mpc.pytorch there is no terminal state: the cost counts ``x_0 .. x_{T-1}``, so
-the last action only pays its own cost and is zero. Each of a fixed number of
-iterations (i) rolls the plan out through the model, (ii) linearises the model along
-it with ``jax.jacfwd``, (iii) runs a Riccati backward pass whose control step solves
-the box-constrained QP (closed form for one control, projected Newton for more;
-clamped controls get zero feedback), and (iv) a forward pass that tries the step
-sizes ``decay^j`` and keeps the first that does not raise the model cost. The best
-plan seen is returned; iterations stop early (are frozen) once the full step is below
-``CONVERGENCE_EPS`` or ``NOT_IMPROVED_LIMIT`` iterations in a row did not improve it.
+the last action only pays its own cost and is zero. From ``u = 0`` (no warm start),
+each of a fixed number of iterations (i) linearises the model along the current plan
+with ``jax.jacfwd``, (ii) runs a Riccati backward pass whose control step solves the
+box-constrained QP (closed form for one control, projected Newton for more; clamped
+controls get zero feedback), and (iii) rolls the new plan out through the model with
+the step sizes ``decay^j``, keeping the first that does not raise the model cost (the
+last if none). The best plan seen is returned; the iterations freeze once the full
+step is below ``CONVERGENCE_EPS`` or more than ``NOT_IMPROVED_LIMIT`` in a row found
+no better plan.
 
 The model is ``(env, params, fault)``, so "MPC on the source model" and "on the target
 model" are the same function with different faults. Its state is the env's whole
@@ -38,6 +39,7 @@ u_mpc`` with the executing state ``x`` of each step.
 """
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple
 
@@ -62,7 +64,7 @@ CONTROL_WEIGHT = 1e-3
 CONVERGENCE_EPS = 1e-7
 """Stop once ``||u_new(alpha=1) - u||`` is below this (mpc.pytorch ``eps``)."""
 BEST_COST_EPS = 1e-4
-"""A new plan replaces the best one when its cost is at most ``best + BEST_COST_EPS``."""
+"""A new plan replaces the best when its cost is at most ``best + BEST_COST_EPS``."""
 NOT_IMPROVED_LIMIT = 5
 """Stop after this many iterations in a row (plus one) without a new best plan."""
 QP_ITERATIONS = 10
@@ -85,8 +87,8 @@ class MPCConfig:
             ``[-action_limit, action_limit]``. Planned actions are always in the box.
         iterations: iLQR iterations per plan.
         action_limit: the box ``|u| <= action_limit`` of the planner.
-        line_search_steps: step sizes ``line_search_decay^j``, ``j < line_search_steps``,
-            tried by the forward pass.
+        line_search_steps: the forward pass tries the step sizes
+            ``line_search_decay^j`` for ``j < line_search_steps``.
         line_search_decay: their ratio.
         f_prev: where a plan's integrator state ``f_prev`` comes from: ``"plant"``
             (the executing env's) or ``"zero"``. Ignored by integrators without one.
@@ -109,7 +111,9 @@ class MPCConfig:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.f_prev not in F_PREV_SOURCES:
-            raise ValueError(f"f_prev must be one of {F_PREV_SOURCES}, got {self.f_prev!r}")
+            raise ValueError(
+                f"f_prev must be one of {F_PREV_SOURCES}, got {self.f_prev!r}"
+            )
         if not self.action_limit > 0:
             raise ValueError(f"action_limit must be > 0, got {self.action_limit!r}")
         if not 0 < self.line_search_decay < 1:
@@ -138,7 +142,9 @@ def mpc_config(env: Env, **overrides) -> MPCConfig:
     fields = {field.name for field in dataclasses.fields(MPCConfig)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
-        raise ValueError(f"unknown MPCConfig fields {unknown}; choose from {sorted(fields)}")
+        raise ValueError(
+            f"unknown MPCConfig fields {unknown}; choose from {sorted(fields)}"
+        )
     paper = env.preset == "paper"
     defaults = {
         "mode": "plan" if paper else "first",
@@ -214,15 +220,17 @@ def box_qp(
     if H.shape[-1] == 1:
         x = jnp.clip(-q / H[0, 0], lower, upper)
     else:
-        objective = lambda x: 0.5 * jnp.sum(x * matvec(H, x), -1) + jnp.sum(q * x, -1)
-        steps = jnp.asarray(0.1 ** np.arange(QP_BACKTRACKS), H.dtype)
+        steps = jnp.asarray(0.1 ** np.arange(QP_BACKTRACKS), H.dtype)[:, None]
+
+        def objective(x):
+            return 0.5 * jnp.sum(x * matvec(H, x)) + jnp.sum(q * x)
 
         def newton(x, _):
             g = matvec(H, x) + q
             dx = -_solve_free(H, g, ~_clamped(x, g, lower, upper))
-            trials = jnp.clip(x + steps[:, None] * dx, lower, upper)
-            decrease = objective(x) - objective(trials)
-            predicted = jnp.sum(g * (x - trials), -1)
+            trials = jnp.clip(x[None] + steps * dx[None], lower[None], upper[None])
+            decrease = objective(x) - jax.vmap(objective)(trials)
+            predicted = jnp.sum(g[None] * (x[None] - trials), -1)
             accepted = decrease >= QP_ARMIJO * predicted
             index = jnp.where(accepted.any(), jnp.argmax(accepted), QP_BACKTRACKS - 1)
             return trials[index], None
@@ -238,12 +246,19 @@ def box_qp(
 
 
 def _trajectory_cost(C, z, u):
+    """``sum_t 0.5 tau_t^T C tau_t`` for ``z: (T, nz)``, ``u: (T, m)``.
+
+    Summed by unrolled adds, not a reduce, which XLA:CPU keeps out of the loop fusion
+    (see :mod:`jaxtransfer._linalg`).
+    """
     tau = jnp.concatenate([z, u], -1)
-    return 0.5 * jnp.sum(tau * matvec(C, tau))
+    terms = tau * matvec(jnp.broadcast_to(C, tau.shape[:1] + C.shape), tau)
+    per_stage = functools.reduce(jnp.add, [terms[:, i] for i in range(tau.shape[1])])
+    return 0.5 * functools.reduce(jnp.add, [per_stage[t] for t in range(tau.shape[0])])
 
 
 def _rollout(model, z0, u):
-    """States ``(T, nz)`` from ``z0`` under ``u: (T, m)`` (the last action moves nothing)."""
+    """States ``(T, nz)`` from ``z0`` under ``u: (T, m)``; ``u[-1]`` moves nothing."""
 
     def body(z, u_t):
         return model(z, u_t), z
@@ -283,7 +298,7 @@ def _backward(C, F, z, u, limit):
 
 
 def _forward(model, C, z0, z, u, K, k, alpha, limit):
-    """The plan ``u_t' = clip(u_t + alpha k_t + K_t (z_t' - z_t))`` rolled out from ``z0``."""
+    """Roll out ``u_t' = clip(u_t + alpha k_t + K_t (z_t' - z_t))`` from ``z0``."""
 
     def control(z_new, z_t, u_t, K_t, k_t):
         return jnp.clip(u_t + alpha * k_t + matvec(K_t, z_new - z_t), -limit, limit)
@@ -297,6 +312,19 @@ def _forward(model, C, z0, z, u, K, k, alpha, limit):
     z_new = jnp.concatenate([z_head, z_last[None]], 0)
     u_new = jnp.concatenate([u_head, u_last[None]], 0)
     return z_new, u_new, _trajectory_cost(C, z_new, u_new)
+
+
+class _Iterate(NamedTuple):
+    """The iLQR carry: the current plan, the best one so far, and the stopping state."""
+
+    u: jax.Array
+    z: jax.Array
+    cost: jax.Array
+    best_u: jax.Array
+    best_z: jax.Array
+    best_cost: jax.Array
+    stale: jax.Array
+    done: jax.Array
 
 
 def ilqr(model, C: jax.Array, z0: jax.Array, u0: jax.Array, config: MPCConfig):
@@ -317,44 +345,47 @@ def ilqr(model, C: jax.Array, z0: jax.Array, u0: jax.Array, config: MPCConfig):
     jacobians = jax.vmap(jax.jacfwd(model, argnums=(0, 1)))
     trials = jax.vmap(_forward, in_axes=(None,) * 7 + (0, None))
 
-    def iteration(carry, index):
-        u, best_u, best_z, best_cost, stale, done = carry
-        z = _rollout(model, z0, u)
-        F_z, F_u = jacobians(z[:-1], u[:-1])
+    def iteration(it: _Iterate, index):
+        F_z, F_u = jacobians(it.z[:-1], it.u[:-1])
         F = jnp.concatenate([F_z, F_u], -1)
         F = jnp.concatenate([F, jnp.zeros_like(F[:1])], 0)
-        K, k = _backward(C, F, z, u, limit)
-        z_try, u_try, cost_try = trials(model, C, z0, z, u, K, k, alphas, limit)
-        accepted = cost_try <= _trajectory_cost(C, z, u)
+        K, k = _backward(C, F, it.z, it.u, limit)
+        z_try, u_try, cost_try = trials(model, C, z0, it.z, it.u, K, k, alphas, limit)
+        accepted = cost_try <= it.cost
         pick = jnp.where(accepted.any(), jnp.argmax(accepted), steps - 1)
-        u_new, z_new, cost_new = u_try[pick], z_try[pick], cost_try[pick]
-        full_step = jnp.sqrt(jnp.sum((u_try[0] - u) ** 2))
-        improved = (index == 0) | (cost_new <= best_cost + BEST_COST_EPS)
-        stale_new = jnp.where(improved & (index > 0), 0, stale + 1)
-        updated = (
-            u_new,
-            jnp.where(improved, u_new, best_u),
-            jnp.where(improved, z_new, best_z),
-            jnp.where(improved, cost_new, best_cost),
-            stale_new,
-            (full_step < CONVERGENCE_EPS) | (stale_new > NOT_IMPROVED_LIMIT),
+        u, z, cost = u_try[pick], z_try[pick], cost_try[pick]
+        full_step = jnp.sqrt(jnp.sum((u_try[0] - it.u) ** 2))
+        improved = (index == 0) | (cost <= it.best_cost + BEST_COST_EPS)
+        stale = jnp.where(improved & (index > 0), 0, it.stale + 1)
+        updated = _Iterate(
+            u=u,
+            z=z,
+            cost=cost,
+            best_u=jnp.where(improved, u, it.best_u),
+            best_z=jnp.where(improved, z, it.best_z),
+            best_cost=jnp.where(improved, cost, it.best_cost),
+            stale=stale,
+            done=(full_step < CONVERGENCE_EPS) | (stale > NOT_IMPROVED_LIMIT),
         )
-        carry = jax.tree.map(lambda old, new: jnp.where(done, old, new), carry, updated)
-        return carry, None
+        frozen = jax.tree.map(
+            lambda old, new: jnp.where(it.done, old, new), it, updated
+        )
+        return frozen, None
 
-    z_init = _rollout(model, z0, u0)
-    init = (
-        u0,
-        u0,
-        z_init,
-        jnp.asarray(jnp.inf, u0.dtype),
-        jnp.zeros((), jnp.int32),
-        jnp.zeros((), bool),
+    z = _rollout(model, z0, u0)
+    cost = _trajectory_cost(C, z, u0)
+    init = _Iterate(
+        u=u0,
+        z=z,
+        cost=cost,
+        best_u=u0,
+        best_z=z,
+        best_cost=jnp.asarray(jnp.inf, u0.dtype),
+        stale=jnp.zeros((), jnp.int32),
+        done=jnp.zeros((), bool),
     )
-    (_, u, z, cost, _, _), _ = jax.lax.scan(
-        iteration, init, jnp.arange(config.iterations)
-    )
-    return u, z, cost
+    last, _ = jax.lax.scan(iteration, init, jnp.arange(config.iterations))
+    return last.best_u, last.best_z, last.best_cost
 
 
 # ---------------------------------------------------------------------------------
@@ -397,7 +428,7 @@ def plan(
     config: MPCConfig,
     u_init: jax.Array | None = None,
 ) -> Plan:
-    """Plan ``config.horizon`` actions from ``state`` on the model ``(env, params, fault)``.
+    """Plan ``T`` actions from ``state`` on the model ``(env, params, fault)``.
 
     Pure; ``jit`` and ``vmap`` it (``env`` and ``config`` are static). The model's
     ``f_prev`` is ``state.f_prev`` (pass zeros for ``config.f_prev="zero"``).
@@ -449,7 +480,9 @@ def _episode(env, config, params, model_fault, true_fault, x0, transform, C):
     """:func:`mpc_episode` without the checks."""
 
     def replan(state):
-        return plan(env, params, model_fault, _planner_state(config, state), C, config).u
+        return plan(
+            env, params, model_fault, _planner_state(config, state), C, config
+        ).u
 
     def act(state, u_mpc):
         u = _applied(config, transform, state.x, u_mpc)
@@ -464,7 +497,9 @@ def _episode(env, config, params, model_fault, true_fault, x0, transform, C):
 
         def one_step(carry, _):
             state, done = carry
-            next_state, (x, u, x_next, reward, terminated) = act(state, replan(state)[0])
+            next_state, (x, u, x_next, reward, terminated) = act(
+                state, replan(state)[0]
+            )
             next_state = freeze(done, state, next_state)
             out = (x, u, next_state.x, jnp.where(done, 0.0, reward), ~done)
             return (next_state, done | terminated), out
@@ -478,8 +513,12 @@ def _episode(env, config, params, model_fault, true_fault, x0, transform, C):
 
     def one_plan(carry, index):
         state, done = carry
-        end, (x, u, x_next, reward, terminated) = jax.lax.scan(act, state, replan(state))
+        end, (x, u, x_next, reward, terminated) = jax.lax.scan(
+            act, state, replan(state)
+        )
         end = freeze(done, state, end)
+        stay = jnp.broadcast_to(state.x, x.shape)
+        x, x_next = jnp.where(done, stay, x), jnp.where(done, stay, x_next)
         # The authors' loop reads `done` once, after the plan's last action.
         finished = done | terminated[-1] | ((index + 1) * T >= env.episode_length)
         valid = jnp.broadcast_to(~done, (T,))
@@ -510,27 +549,36 @@ def _validated(env, model_fault, true_fault, x0, x0_ndim, transform, config, par
     config = mpc_config(env) if config is None else config
     if not isinstance(config, MPCConfig):
         raise ValueError(f"config must be an MPCConfig, got {type(config).__name__}")
+    faults = []
     for name, fault in (("model_fault", model_fault), ("true_fault", true_fault)):
         if not isinstance(fault, Fault):
             raise ValueError(f"{name} must be a Fault, got {type(fault).__name__}")
         for part in ("F_A", "F_B"):
             value = _checks.array(f"{name}.{part}", getattr(fault, part), ndim=2)
             _checks.trailing_shape(f"{name}.{part}", value, (n, n))
+        faults.append(jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), fault))
     x0 = _checks.array("x0s" if x0_ndim == 2 else "x0", x0, ndim=x0_ndim)
     _checks.trailing_shape("x0s" if x0_ndim == 2 else "x0", x0, (n,))
     if transform is not None:
         if not isinstance(transform, Transform):
-            raise ValueError(f"transform must be a Transform, got {type(transform).__name__}")
-        _checks.trailing_shape("transform.S", _checks.array("transform.S", transform.S), (m, n))
-        _checks.trailing_shape("transform.M", _checks.array("transform.M", transform.M), (m, m))
+            raise ValueError(
+                f"transform must be a Transform, got {type(transform).__name__}"
+            )
+        _checks.trailing_shape(
+            "transform.S", _checks.array("transform.S", transform.S), (m, n)
+        )
+        _checks.trailing_shape(
+            "transform.M", _checks.array("transform.M", transform.M), (m, m)
+        )
         transform = Transform(
-            S=jnp.asarray(transform.S, jnp.float32), M=jnp.asarray(transform.M, jnp.float32)
+            S=jnp.asarray(transform.S, jnp.float32),
+            M=jnp.asarray(transform.M, jnp.float32),
         )
     C = cost_matrix(env) if C is None else _checks.array("C", C, ndim=2)
     _checks.trailing_shape("C", C, (n + m, n + m))
     params = env.system.nominal_params if params is None else params
-    x0 = jnp.asarray(x0, jnp.float32)
-    return config, x0, transform, jnp.asarray(C, jnp.float32), params
+    x0, C = jnp.asarray(x0, jnp.float32), jnp.asarray(C, jnp.float32)
+    return config, *faults, x0, transform, C, params
 
 
 def mpc_episode(
@@ -567,7 +615,7 @@ def mpc_episode(
     Raises:
         ValueError: for a wrong type or shape, or NaN/inf in a concrete input.
     """
-    config, x0, transform, C, params = _validated(
+    config, model_fault, true_fault, x0, transform, C, params = _validated(
         env, model_fault, true_fault, x0, 1, transform, config, params, C
     )
     return _episode_jit(env, config, params, model_fault, true_fault, x0, transform, C)
@@ -584,18 +632,20 @@ def mpc_returns(
     params: Params | None = None,
     C: jax.Array | None = None,
 ) -> jax.Array:
-    """Undiscounted returns ``(N,)`` of :func:`mpc_episode` from each of ``x0s: (N, n)``.
+    """Undiscounted returns ``(N,)`` of :func:`mpc_episode` from each ``x0s: (N, n)``.
+
+    Jitted and ``vmap``-able like :func:`mpc_episode`, whose arguments it takes with
+    ``x0s: (N, n)`` for ``x0``; the episodes from ``x0s`` run as one ``vmap``.
 
     Examples:
-        >>> from jaxtransfer.systems import make, no_fault
-        >>> env = make("temperature")
+        >>> from jaxtransfer.systems import make
+        >>> env = make("temperature")  # paper preset: whole plans of 5 actions
         >>> fault = env.system.paper_fault
-        >>> config = mpc_config(env, iterations=2)
-        >>> returns = mpc_returns(env, fault, fault, [[0.5]], config=config)
-        >>> returns.shape, bool(returns[0] < 0)
+        >>> returns = mpc_returns(env, fault, fault, [[0.5]], config=mpc_config(env))
+        >>> returns.shape, bool(-20.0 < returns[0] < -1.0)  # x: 0.5 -> 0 in ~1.2 s
         ((1,), True)
     """
-    config, x0s, transform, C, params = _validated(
+    config, model_fault, true_fault, x0s, transform, C, params = _validated(
         env, model_fault, true_fault, x0s, 2, transform, config, params, C
     )
     return _returns_jit(env, config, params, model_fault, true_fault, x0s, transform, C)

@@ -7,9 +7,11 @@ and II(b), trained over several seeds) by :func:`~jaxtransfer.tables.rl.write_rl
 
 from jaxtransfer.tables import paper_values
 from jaxtransfer.tables.lqr import lqr_table
+from jaxtransfer.tables.mpc import mpc_table
 
 CLASSICAL = {
     "lqr": (lqr_table, paper_values.LQR, "Table I(a): LQR"),
+    "mpc": (mpc_table, paper_values.MPC, "Table I(b): MPC"),
 }
 """``name -> (table function, paper values, title)``; the function takes
 ``(preset, seed, systems)`` and returns ``{"systems": {system: {row: cell}}, ...}``."""
@@ -17,4 +19,4 @@ CLASSICAL = {
 TABLES = (*CLASSICAL, "rl")
 """Every table ``jaxtransfer reproduce --tables`` accepts."""
 
-__all__ = ["CLASSICAL", "TABLES", "lqr_table", "paper_values"]
+__all__ = ["CLASSICAL", "TABLES", "lqr_table", "mpc_table", "paper_values"]
