@@ -145,6 +145,13 @@ def _parser() -> argparse.ArgumentParser:
         help="episodes of pi_s on the target for identification (default 5)",
     )
     sweep.add_argument(
+        "--budget-scale",
+        type=_fraction,
+        default=0.1,
+        help="ppo only: fraction of the authors' PPO budget for pi_s and each "
+        "fine-tune (default 0.1)",
+    )
+    sweep.add_argument(
         "--out",
         type=Path,
         default=None,
@@ -198,6 +205,7 @@ def sweep(args: argparse.Namespace, command: str) -> None:
             chunk_size=args.chunk_size,
             devices=args.devices,
             buffer_episodes=args.buffer_episodes,
+            budget_scale=args.budget_scale,
         )
         for system in args.system
         for controller in args.controller

@@ -7,7 +7,8 @@ the mean evaluation return on the target:
 - **normalised jumpstart** ``(J(pi_t) - J(pi_s)) / (J(pi_oracle) - J(pi_s))``: the
   fraction of the gap to the oracle (the controller designed on the target) that the
   transform closes; 1 is oracle-level, 0 no gain, < 0 negative transfer. Undefined
-  (NaN) when the gap is below ``tol``, i.e. the fault barely hurts ``pi_s``;
+  (NaN) when the gap is below ``tol (1 + |J(pi_s)|)`` (default 1 %), i.e. the fault
+  barely hurts ``pi_s`` and the ratio would be noise;
 - **positive-transfer rate**: the fraction of faults with jumpstart ``> tol``;
 - **asymptotic improvement**: final return of fine-tuning with the transform minus
   final return without it (``pi_s*``);
@@ -30,7 +31,7 @@ def jumpstart(J_transfer: jax.Array, J_source: jax.Array) -> jax.Array:
 
 @jax.jit
 def normalised_jumpstart(
-    J_transfer: jax.Array, J_source: jax.Array, J_oracle: jax.Array, tol: float = 1e-6
+    J_transfer: jax.Array, J_source: jax.Array, J_oracle: jax.Array, tol: float = 1e-2
 ) -> jax.Array:
     """``(J_t - J_s) / (J_oracle - J_s)``; NaN where ``|J_oracle - J_s| <= tol (1 +
     |J_s|)``."""

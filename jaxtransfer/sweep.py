@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtransfer import faults as fault_families
-from jaxtransfer import metrics
+from jaxtransfer import metrics, sweep_mpc, sweep_ppo
 from jaxtransfer._linalg import matmul
 from jaxtransfer.control import linear_feedback, lqr
 from jaxtransfer.env import Env, initial_states
@@ -35,7 +35,7 @@ from jaxtransfer.rollout import episode_return, rollout
 from jaxtransfer.systems import Fault, linearize, make, no_fault
 from jaxtransfer.transform import mismatch_operator, transform_matrices
 
-CONTROLLERS = ("lqr",)
+CONTROLLERS = ("lqr", "mpc", "ppo")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +53,8 @@ class SweepConfig:
         devices: local devices to shard each chunk's fault axis over.
         buffer_episodes: episodes of ``pi_s`` on the target used to identify it (paper: 5).
         source_episodes: episodes of ``pi_s`` on the source used to identify it (paper: 1).
+        budget_scale: ``ppo`` only: fraction of the authors' PPO step budget for
+            training ``pi_s`` and for each fine-tune.
     """
 
     system: str
@@ -65,6 +67,7 @@ class SweepConfig:
     devices: int = 1
     buffer_episodes: int = 5
     source_episodes: int = 1
+    budget_scale: float = 0.1
 
     def __post_init__(self):
         make(self.system, self.preset)  # validates both names
@@ -85,6 +88,8 @@ class SweepConfig:
             raise ValueError(
                 f"chunk_size ({self.chunk_size}) must be a multiple of devices ({self.devices})"
             )
+        if not 0 < self.budget_scale <= 1:
+            raise ValueError(f"budget_scale must be in (0, 1], got {self.budget_scale}")
         episodes = make(self.system, self.preset).eval_episodes
         if self.buffer_episodes > episodes:
             raise ValueError(
@@ -126,8 +131,9 @@ def _identify_source(env: Env, K_s: jax.Array, x0s: jax.Array):
 _identify_source_jit = jax.jit(_identify_source, static_argnums=0)
 
 
-def _lqr_context(env: Env, config: SweepConfig) -> dict:
+def _lqr_context(env: Env, config: SweepConfig, folder: Path) -> dict:
     """Everything shared by all faults: the source gain and the identified source model."""
+    del folder  # nothing to save: K_s is a closed-form design
     A_s, B_s = linearize(env.system)
     K_s, _, _ = lqr(A_s, B_s, env.Q, env.R)
     x0s = initial_states(env, env.eval_episodes, config.seed)
@@ -203,18 +209,29 @@ def lqr_fault(env: Env, config: SweepConfig, context: dict, fault: Fault) -> dic
 
 
 class Evaluator(NamedTuple):
-    """A controller's sweep: ``context(env, config)`` once per sweep, then
+    """A controller's sweep: ``context(env, config, folder)`` once per sweep, then
     ``per_fault(env, config, context, fault)`` vmapped over faults. ``per_fault`` may
     read only the config fields named in ``static_fields`` (they key its compile cache).
+    ``extras(env, config)`` gives arrays saved once beside the per-fault ones.
     """
 
     context: Callable
     per_fault: Callable
     static_fields: tuple[str, ...]
+    extras: Callable | None = None
 
 
 EVALUATORS: dict[str, Evaluator] = {
     "lqr": Evaluator(_lqr_context, lqr_fault, ("buffer_episodes",)),
+    "mpc": Evaluator(
+        sweep_mpc.mpc_context, sweep_mpc.mpc_fault, ("buffer_episodes", "seed")
+    ),
+    "ppo": Evaluator(
+        sweep_ppo.ppo_context,
+        sweep_ppo.ppo_fault,
+        ("buffer_episodes", "budget_scale", "seed"),
+        lambda env, config: {"curve_steps": sweep_ppo.curve_steps(env, config)},
+    ),
 }
 
 _COMPILED: dict[tuple, Callable] = {}
@@ -342,7 +359,7 @@ def run_sweep(
             chunks.append(_load_chunk(path, meta))
         else:
             if context is None:
-                context = EVALUATORS[config.controller].context(env, config)
+                context = EVALUATORS[config.controller].context(env, config, folder)
             padded = jax.tree.map(
                 lambda a: np.concatenate([a, np.repeat(a[-1:], size - count, 0)]), chunk
             )
@@ -362,6 +379,9 @@ def run_sweep(
     arrays = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
     arrays["F_A"], arrays["F_B"] = np.asarray(faults.F_A), np.asarray(faults.F_B)
     arrays["fault_magnitude"] = magnitude
+    extras = EVALUATORS[config.controller].extras
+    if extras is not None:
+        arrays |= {k: np.asarray(v) for k, v in extras(env, config).items()}
     np.savez(folder / "arrays.npz", **arrays)
     summary = summarise(arrays) | {
         "config": dataclasses.asdict(config),
@@ -384,19 +404,24 @@ def _describe(values: np.ndarray) -> dict:
 
 
 def summarise(arrays: dict) -> dict:
-    """Medians, quantiles, positive-transfer rates and flag counts of a sweep's arrays."""
+    """Medians, quantiles, positive-transfer rates and flag counts of a sweep's arrays.
+
+    For an RL sweep also the asymptotic improvement of ``pi_t^-`` and ``pi_t^+`` over
+    ``pi_s*`` and their time to threshold (first logged step whose ``ep_rew_mean``
+    reaches ``J_s + 0.9 (J_oracle - J_s)``; censored when never).
+    """
     J = {
         k[len("returns_") :]: arrays[k].mean(-1)
         for k in arrays
         if k.startswith("returns_")
     }
+    oracle_ok = arrays["oracle_valid"].astype(bool)
     summary = {
         "faults": int(J["source"].shape[0]),
         "mean_return": {k: _describe(v) for k, v in J.items()},
     }
     for variant in ("transfer_known", "transfer_identified"):
         jump = np.asarray(metrics.jumpstart(J[variant], J["source"]))
-        oracle_ok = arrays["oracle_valid"].astype(bool)
         normalised = np.asarray(
             metrics.normalised_jumpstart(J[variant], J["source"], J["oracle"])
         )
@@ -407,18 +432,39 @@ def summarise(arrays: dict) -> dict:
                 metrics.positive_transfer_rate(J[variant], J["source"])
             ),
         }
-    summary["transfer_identified"]["beats_certainty_equivalent_rate"] = float(
-        np.mean(J["transfer_identified"] > J["certainty_equivalent"])
-    )
-    summary["flags"] = {
-        k: int(np.sum(arrays[k])) for k in arrays if k.startswith("diverged_")
-    } | {
-        "oracle_invalid": int(np.sum(~arrays["oracle_valid"].astype(bool))),
-        "certainty_equivalent_invalid": int(
+    if "certainty_equivalent" in J:
+        summary["transfer_identified"]["beats_certainty_equivalent_rate"] = float(
+            np.mean(J["transfer_identified"] > J["certainty_equivalent"])
+        )
+    if "curve_steps" in arrays:
+        summary["fine_tuning"] = {}
+        for variant in ("pi_s_star", "pi_t_minus", "pi_t_plus"):
+            step, reached = metrics.time_to_threshold(
+                arrays[f"curve_{variant}"],
+                arrays["curve_steps"],
+                J["source"],
+                J["oracle"],
+            )
+            step, reached = np.asarray(step), np.asarray(reached) & oracle_ok
+            entry = {
+                "time_to_threshold": _describe(np.where(reached, step, np.nan)),
+                "censored": int(np.sum(~reached)),
+            }
+            if variant != "pi_s_star":
+                entry["asymptotic_improvement"] = _describe(
+                    np.asarray(
+                        metrics.asymptotic_improvement(J[variant], J["pi_s_star"])
+                    )
+                )
+            summary["fine_tuning"][variant] = entry
+    flags = {k: int(np.sum(arrays[k])) for k in arrays if k.startswith("diverged_")}
+    flags["oracle_invalid"] = int(np.sum(~oracle_ok))
+    if "certainty_equivalent_valid" in arrays:
+        flags["certainty_equivalent_invalid"] = int(
             np.sum(~arrays["certainty_equivalent_valid"].astype(bool))
-        ),
-        "identification_rank_deficient": int(
-            np.sum(~arrays["identified_full_rank"].astype(bool))
-        ),
-    }
+        )
+    flags["identification_rank_deficient"] = int(
+        np.sum(~arrays["identified_full_rank"].astype(bool))
+    )
+    summary["flags"] = flags
     return summary

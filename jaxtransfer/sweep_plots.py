@@ -9,7 +9,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxtransfer.metrics import normalised_jumpstart  # noqa: E402
+from jaxtransfer.metrics import normalised_jumpstart, time_to_threshold  # noqa: E402
 
 VARIANTS = {
     "transfer_known": "π_t, known F",
@@ -35,7 +35,8 @@ def _normalised(arrays: dict, variant: str) -> np.ndarray:
 
 
 def plot_sweep(folder: str | Path) -> list[Path]:
-    """Write ``jumpstart_distributions.png`` and ``jumpstart_vs_magnitude.png``.
+    """Write ``jumpstart_distributions.png``, ``jumpstart_vs_magnitude.png`` and, for
+    RL sweeps, ``time_to_threshold.png``.
 
     Normalised jumpstart ``(J_t - J_s)/(J_oracle - J_s)`` per system and controller
     (1 = as good as the oracle, 0 = no gain, < 0 = negative transfer), clipped to
@@ -85,7 +86,45 @@ def plot_sweep(folder: str | Path) -> list[Path]:
     magnitude = folder / "jumpstart_vs_magnitude.png"
     fig.savefig(magnitude, dpi=120)
     plt.close(fig)
-    return [distributions, magnitude]
+    written = [distributions, magnitude]
+    rl = [key for key in keys if "curve_steps" in sweeps[key]]
+    if rl:
+        written.append(
+            _plot_time_to_threshold(folder, {key: sweeps[key] for key in rl})
+        )
+    return written
+
+
+FINE_TUNES = {"pi_s_star": "π_s*", "pi_t_minus": "π_t^-", "pi_t_plus": "π_t^+"}
+
+
+def _plot_time_to_threshold(folder: Path, sweeps: dict) -> Path:
+    """Fraction of faults whose fine-tuning curve has reached the threshold, by step."""
+    fig, axes = plt.subplots(
+        1, len(sweeps), figsize=(3.2 * len(sweeps), 2.6), squeeze=False
+    )
+    for ax, (key, arrays) in zip(axes[0], sweeps.items(), strict=True):
+        steps = arrays["curve_steps"]
+        J_s = arrays["returns_source"].mean(-1)
+        J_o = arrays["returns_oracle"].mean(-1)
+        ok = arrays["oracle_valid"].astype(bool)
+        for variant, label in FINE_TUNES.items():
+            step, reached = time_to_threshold(
+                arrays[f"curve_{variant}"], steps, J_s, J_o
+            )
+            step, reached = np.asarray(step), np.asarray(reached) & ok
+            share = [(reached & (step <= s)).sum() / max(ok.sum(), 1) for s in steps]
+            ax.step(steps, share, where="post", label=label)
+        ax.set_title(f"{key[0]} / {key[1]} ({len(J_s)} faults)", fontsize=9)
+        ax.set_xlabel("fine-tuning steps")
+        ax.set_ylim(0, 1)
+    axes[0, 0].set_ylabel("reached 90 % of the gap")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    path = folder / "time_to_threshold.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def summary_table(folder: str | Path) -> str:
@@ -104,6 +143,6 @@ def summary_table(folder: str | Path) -> str:
             f"| {path.parent.parent.name} | {path.parent.name} | {s['faults']} | "
             f"{known['positive_transfer_rate']:.3f} / {ident['positive_transfer_rate']:.3f} | "
             f"{med(known):.3f} / {med(ident):.3f} | "
-            f"{ident['beats_certainty_equivalent_rate']:.3f} | {flags} |"
+            f"{ident.get('beats_certainty_equivalent_rate', float('nan')):.3f} | {flags} |"
         )
     return "\n".join(lines) + "\n"

@@ -11,6 +11,7 @@ import pytest
 from jaxtransfer import faults, metrics
 from jaxtransfer.sweep import ChunkError, SweepConfig, run_sweep
 from jaxtransfer.systems import make
+from jaxtransfer.tables.mpc import mpc_rows
 
 
 def test_metrics_on_hand_made_numbers():
@@ -213,3 +214,47 @@ def test_two_host_devices_give_the_same_arrays(tmp_path):
     one, two = _arrays(tmp_path / "one"), _arrays(tmp_path / "two")
     for key in one:
         np.testing.assert_allclose(two[key], one[key], rtol=1e-6, err_msg=key)
+
+
+def test_mpc_sweep_on_the_paper_fault_matches_the_mpc_table(tmp_path):
+    run_sweep(
+        _config(controller="mpc", family="paper", faults=1, chunk_size=1),
+        tmp_path,
+        progress_fn=None,
+    )
+    with np.load(tmp_path / "spring_mass" / "mpc" / "arrays.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    for name in ("transfer_identified", "certainty_equivalent"):
+        assert np.all(np.isfinite(arrays[f"returns_{name}"]))
+    rows = mpc_rows("spring_mass", "clean", seed=0)  # the table's own code path
+    for sweep_name, row in (
+        ("source", "pi_s_on_Pt"),
+        ("oracle", "pi_mpc_on_Pt"),
+        ("transfer_known", "pi_t_on_Pt"),
+    ):
+        np.testing.assert_allclose(
+            arrays[f"returns_{sweep_name}"][0], rows[row]["returns"], rtol=1e-4
+        )
+    assert rows["pi_t_on_Pt"]["mean"] > rows["pi_s_on_Pt"]["mean"]
+
+
+def test_ppo_sweep_trains_the_source_once_and_keeps_curves(tmp_path):
+    config = _config(controller="ppo", faults=2, chunk_size=2, budget_scale=0.02)
+    summary = run_sweep(config, tmp_path, progress_fn=None)
+    folder = tmp_path / "spring_mass" / "ppo"
+    saved = folder / "source_policy.msgpack"
+    assert saved.exists()
+    with np.load(folder / "arrays.npz") as data:
+        first = {k: data[k] for k in data.files}
+    assert first["curve_pi_t_plus"].shape == (2, first["curve_steps"].shape[0])
+    assert set(summary["fine_tuning"]) == {"pi_s_star", "pi_t_minus", "pi_t_plus"}
+    # Rerunning from scratch (chunks and arrays deleted) reuses the saved pi_s: the
+    # file is untouched and the results are identical.
+    stamp = saved.stat().st_mtime_ns
+    for path in (folder / "chunks").iterdir():
+        path.unlink()
+    run_sweep(config, tmp_path, progress_fn=None)
+    assert saved.stat().st_mtime_ns == stamp
+    with np.load(folder / "arrays.npz") as data:
+        for key in first:
+            np.testing.assert_array_equal(data[key], first[key], err_msg=key)
