@@ -145,6 +145,13 @@ def _parser() -> argparse.ArgumentParser:
         help="episodes of pi_s on the target for identification (default 5)",
     )
     sweep.add_argument(
+        "--distributed",
+        action="store_true",
+        help="multi-host: call jax.distributed.initialize() (coordinator from the "
+        "cluster environment, e.g. SLURM); each process computes its share of the "
+        "chunks into the shared --out and process 0 writes the results",
+    )
+    sweep.add_argument(
         "--budget-scale",
         type=_fraction,
         default=0.1,
@@ -192,6 +199,9 @@ def sweep(args: argparse.Namespace, command: str) -> None:
         # If one already ran, the sweep itself reports too few devices.
         with contextlib.suppress(RuntimeError):
             jax.config.update("jax_num_cpu_devices", args.devices)
+    if args.distributed:
+        jax.distributed.initialize()
+    process = dict(process_index=jax.process_index(), process_count=jax.process_count())
     family = Path(args.family).stem if args.family.endswith(".npz") else args.family
     out = args.out if args.out is not None else Path("results") / "sweeps" / family
     configs = [
@@ -213,7 +223,9 @@ def sweep(args: argparse.Namespace, command: str) -> None:
     for config in configs:  # validate every family/system pair before running any
         sample_faults(config.family, make(config.system, config.preset).system, 1, 0)
     for config in configs:
-        run_sweep(config, out)
+        run_sweep(config, out, **process)
+    if process["process_index"] != 0:
+        return
     plot_sweep(out)
     table = summary_table(out)
     write_atomic(

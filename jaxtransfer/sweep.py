@@ -320,15 +320,30 @@ def print_progress(
 
 
 def run_sweep(
-    config: SweepConfig, out: Path, progress_fn: Callable | None = print_progress
-) -> dict:
+    config: SweepConfig,
+    out: Path,
+    progress_fn: Callable | None = print_progress,
+    *,
+    process_index: int = 0,
+    process_count: int = 1,
+    poll_s: float = 5.0,
+) -> dict | None:
     """Run (or resume) one sweep; returns its summary and writes arrays and summary.
 
     Files under ``out/<system>/<controller>/``: ``chunks/chunk_#####.npz`` (one per
     chunk, written atomically), then ``arrays.npz`` (all faults) and ``summary.json``.
     ``progress_fn(label, chunks_done, chunks, faults_done, faults, elapsed_s)`` is
     called after each chunk (``None``: silent).
+
+    Several processes (hosts) sharing ``out`` split the chunks: process ``k`` of ``P``
+    computes chunks ``i`` with ``i % P == k``. Process 0 then waits for the others'
+    chunk files (polling every ``poll_s`` s) and writes the arrays and summary; the
+    others return ``None`` once their share is on disk.
     """
+    if not 0 <= process_index < process_count:
+        raise ValueError(
+            f"process_index must be in [0, {process_count}), got {process_index}"
+        )
     env = make(config.system, config.preset)
     faults = fault_families.sample(
         config.family, env.system, config.faults, config.seed
@@ -342,7 +357,7 @@ def run_sweep(
     size = config.chunk_size
     n_chunks = -(-total // size)
     t0 = time.perf_counter()
-    chunks = []
+    chunks, others = {}, {}
     for i in range(n_chunks):
         path = folder / "chunks" / f"chunk_{i:05d}.npz"
         chunk = jax.tree.map(lambda a: a[i * size : (i + 1) * size], faults)
@@ -356,7 +371,10 @@ def run_sweep(
             ).hexdigest()[:16],
         }
         if path.exists():
-            chunks.append(_load_chunk(path, meta))
+            chunks[i] = _load_chunk(path, meta)
+        elif i % process_count != process_index:
+            others[i] = (path, meta)
+            continue
         else:
             if context is None:
                 context = EVALUATORS[config.controller].context(env, config, folder)
@@ -366,7 +384,7 @@ def run_sweep(
             result = evaluate_chunk(context, _sharded(padded, config.devices))
             arrays = {k: np.asarray(v)[:count] for k, v in result.items()}
             _save_chunk(path, arrays, meta)
-            chunks.append(arrays)
+            chunks[i] = arrays
         if progress_fn is not None:
             progress_fn(
                 f"{config.system}/{config.controller}",
@@ -376,6 +394,16 @@ def run_sweep(
                 total,
                 time.perf_counter() - t0,
             )
+    if process_index != 0:
+        return None
+    while others:  # chunks of other processes: wait until they are on disk
+        for i, (path, meta) in list(others.items()):
+            if path.exists():
+                chunks[i] = _load_chunk(path, meta)
+                del others[i]
+        if others:
+            time.sleep(poll_s)
+    chunks = [chunks[i] for i in range(n_chunks)]
     arrays = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
     arrays["F_A"], arrays["F_B"] = np.asarray(faults.F_A), np.asarray(faults.F_B)
     arrays["fault_magnitude"] = magnitude

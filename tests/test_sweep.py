@@ -258,3 +258,17 @@ def test_ppo_sweep_trains_the_source_once_and_keeps_curves(tmp_path):
     with np.load(folder / "arrays.npz") as data:
         for key in first:
             np.testing.assert_array_equal(data[key], first[key], err_msg=key)
+
+
+def test_two_processes_split_the_chunks(tmp_path):
+    reference = tmp_path / "reference"
+    run_sweep(_config(), reference, progress_fn=None)
+    shared = tmp_path / "shared"
+    assert run_sweep(_config(), shared, None, process_index=1, process_count=2) is None
+    chunks = shared / "spring_mass" / "lqr" / "chunks"
+    assert sorted(p.name for p in chunks.iterdir()) == ["chunk_00001.npz"]
+    summary = run_sweep(_config(), shared, None, process_index=0, process_count=2)
+    assert summary["faults"] == 12
+    ours, ref = _arrays(shared), _arrays(reference)
+    for key in ref:
+        np.testing.assert_array_equal(ours[key], ref[key], err_msg=key)
