@@ -147,9 +147,21 @@ def _parser() -> argparse.ArgumentParser:
     sweep.add_argument(
         "--distributed",
         action="store_true",
-        help="multi-host: call jax.distributed.initialize() (coordinator from the "
-        "cluster environment, e.g. SLURM); each process computes its share of the "
-        "chunks into the shared --out and process 0 writes the results",
+        help="multi-host: call jax.distributed.initialize() (auto-detected on SLURM, "
+        "Open MPI and Kubernetes, else from the three options below); each process "
+        "computes its share of the chunks into the shared --out and process 0 writes "
+        "the results",
+    )
+    sweep.add_argument(
+        "--coordinator", help="with --distributed: host:port of process 0"
+    )
+    sweep.add_argument(
+        "--num-processes",
+        type=_positive,
+        help="with --distributed: number of processes",
+    )
+    sweep.add_argument(
+        "--process-id", type=int, help="with --distributed: this process"
     )
     sweep.add_argument(
         "--budget-scale",
@@ -200,7 +212,11 @@ def sweep(args: argparse.Namespace, command: str) -> None:
         with contextlib.suppress(RuntimeError):
             jax.config.update("jax_num_cpu_devices", args.devices)
     if args.distributed:
-        jax.distributed.initialize()
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator,
+            num_processes=args.num_processes,
+            process_id=args.process_id,
+        )
     process = dict(process_index=jax.process_index(), process_count=jax.process_count())
     family = Path(args.family).stem if args.family.endswith(".npz") else args.family
     out = args.out if args.out is not None else Path("results") / "sweeps" / family
