@@ -74,6 +74,14 @@ def rollout(
     return Trajectory(x=x, u=u, x_next=x_next, reward=reward, valid=valid)
 
 
+def flatten_episodes(trajectories: Trajectory):
+    """Rows for identification from ``(E, T, ...)`` episodes: ``(x, u, x_next, valid)``
+    of shapes ``(E T, n)``, ``(E T, m)``, ``(E T, n)``, ``(E T,)``."""
+    rows = lambda a: a.reshape((-1, *a.shape[2:]))  # noqa: E731
+    t = trajectories
+    return rows(t.x), rows(t.u), rows(t.x_next), rows(t.valid)
+
+
 def diverged(env: Env, trajectory: Trajectory) -> jax.Array:
     """Whether the episode hit ``env.state_bound`` (an unstable closed loop). Bool."""
     return jnp.any(jnp.abs(trajectory.x_next) >= env.state_bound)

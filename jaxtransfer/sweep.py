@@ -31,7 +31,7 @@ from jaxtransfer._linalg import matmul
 from jaxtransfer.control import linear_feedback, lqr
 from jaxtransfer.env import Env, initial_states
 from jaxtransfer.identify import fit_linear_core
-from jaxtransfer.rollout import episode_return, rollout
+from jaxtransfer.rollout import episode_return, flatten_episodes, rollout
 from jaxtransfer.systems import Fault, linearize, make, no_fault
 from jaxtransfer.transform import mismatch_operator, transform_matrices
 
@@ -110,22 +110,11 @@ class SweepConfig:
 # --------------------------------------------------------------------------------------
 
 
-def _flatten_episodes(trajectories):
-    """``(E, T, ...)`` trajectories -> ``(E T, ...)`` rows and their ``(E T,)`` mask."""
-    rows = lambda a: a.reshape((-1, *a.shape[2:]))  # noqa: E731
-    return (
-        rows(trajectories.x),
-        rows(trajectories.u),
-        rows(trajectories.x_next),
-        rows(trajectories.valid),
-    )
-
-
 def _identify_source(env: Env, K_s: jax.Array, x0s: jax.Array):
     """``(A_s_hat, B_s_hat, FitDiagnostics)`` from episodes of ``pi_s`` on ``P_s``."""
     nominal = no_fault(env.system.state_dim)
     runs = jax.vmap(lambda x0: rollout(env, linear_feedback, K_s, nominal, x0))(x0s)
-    return fit_linear_core(*_flatten_episodes(runs), env.dt)
+    return fit_linear_core(*flatten_episodes(runs), env.dt)
 
 
 _identify_source_jit = jax.jit(_identify_source, static_argnums=0)
@@ -168,7 +157,7 @@ def lqr_fault(env: Env, config: SweepConfig, context: dict, fault: Fault) -> dic
     buffer = jax.vmap(lambda x0: rollout(env, linear_feedback, K_s, fault, x0))(
         x0s[: config.buffer_episodes]
     )
-    A_t_hat, B_t_hat, fit = fit_linear_core(*_flatten_episodes(buffer), env.dt)
+    A_t_hat, B_t_hat, fit = fit_linear_core(*flatten_episodes(buffer), env.dt)
 
     # Known and identified models side by side: one transform and one LQR solve each.
     A_src = jnp.stack([A_s, context["A_s_hat"]])

@@ -19,6 +19,7 @@ from jaxtransfer._linalg import matmul
 from jaxtransfer.control.mpc import mpc_config, mpc_episode, mpc_returns
 from jaxtransfer.env import Env, initial_states
 from jaxtransfer.identify import estimate_fault, fit_linear_core
+from jaxtransfer.rollout import flatten_episodes
 from jaxtransfer.systems import Fault, linearize, no_fault
 from jaxtransfer.transform import Transform, mismatch_operator, transform_matrices
 
@@ -31,19 +32,13 @@ POLICIES = (
 )
 
 
-def _flat(trajectories):
-    rows = lambda a: a.reshape((-1, *a.shape[2:]))  # noqa: E731
-    t = trajectories
-    return rows(t.x), rows(t.u), rows(t.x_next), rows(t.valid)
-
-
 def _source_fit(env: Env, x0s: jax.Array):
     nominal = no_fault(env.system.state_dim)
     config = mpc_config(env)
     runs = jax.vmap(lambda x0: mpc_episode(env, nominal, nominal, x0, config=config))(
         x0s
     )
-    return fit_linear_core(*_flat(runs), env.dt)
+    return fit_linear_core(*flatten_episodes(runs), env.dt)
 
 
 def mpc_context(env: Env, config, folder: Path) -> dict:
@@ -69,7 +64,7 @@ def mpc_fault(env: Env, config, context: dict, fault: Fault) -> dict:
         x0s
     )
     buffer = jax.tree.map(lambda a: a[: config.buffer_episodes], source)
-    A_t_hat, B_t_hat, fit = fit_linear_core(*_flat(buffer), env.dt)
+    A_t_hat, B_t_hat, fit = fit_linear_core(*flatten_episodes(buffer), env.dt)
     A_src = jnp.stack([A_s, context["A_s_hat"]])
     B_src = jnp.stack([B_s, context["B_s_hat"]])
     A_tgt, B_tgt = jnp.stack([A_t, A_t_hat]), jnp.stack([B_t, B_t_hat])

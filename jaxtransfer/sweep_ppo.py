@@ -10,8 +10,6 @@ curves for time-to-threshold, and evaluated at the end for asymptotic improvemen
 """
 
 import dataclasses
-import os
-import tempfile
 from pathlib import Path
 
 import flax.serialization
@@ -23,8 +21,9 @@ from jaxtransfer.control import linear_feedback, lqr
 from jaxtransfer.env import Env, initial_states
 from jaxtransfer.identify import fit_linear_core
 from jaxtransfer.rl.ppo import config_networks, make_train, sb3_config
-from jaxtransfer.rollout import episode_returns, rollout
+from jaxtransfer.rollout import episode_returns, flatten_episodes, rollout
 from jaxtransfer.systems import Fault, linearize, no_fault
+from jaxtransfer.tables.common import write_atomic
 from jaxtransfer.transform import Transform, transform_matrices
 
 SOURCE_FILE = "source_policy.msgpack"
@@ -43,23 +42,9 @@ def _ppo_config(env: Env, config):
     return sb3_config(env.system.name, env.preset, budget_scale=config.budget_scale)
 
 
-def _flat(trajectories):
-    rows = lambda a: a.reshape((-1, *a.shape[2:]))  # noqa: E731
-    t = trajectories
-    return rows(t.x), rows(t.u), rows(t.x_next), rows(t.valid)
-
-
 def _fit(env, networks, params, fault, x0s):
     runs = jax.vmap(lambda x0: rollout(env, networks.mean, params, fault, x0))(x0s)
-    return fit_linear_core(*_flat(runs), env.dt)
-
-
-def _save_atomic(path: Path, payload: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "wb") as file:
-        file.write(payload)
-    os.replace(tmp, path)
+    return fit_linear_core(*flatten_episodes(runs), env.dt)
 
 
 def ppo_context(env: Env, config, folder: Path) -> dict:
@@ -76,7 +61,7 @@ def ppo_context(env: Env, config, folder: Path) -> dict:
         params = make_train(ppo)(
             key_train, no_fault(env.system.state_dim), template
         ).params
-        _save_atomic(path, flax.serialization.to_bytes(params))
+        write_atomic(path, flax.serialization.to_bytes(params))
     x0s = initial_states(env, env.eval_episodes, config.seed)
     nominal = no_fault(env.system.state_dim)
     A_s_hat, B_s_hat, _ = jax.jit(_fit, static_argnums=(0, 1))(

@@ -10,7 +10,7 @@ from numpy_reference import FIELDS, paper_episode
 
 from jaxtransfer.control import linear_feedback
 from jaxtransfer.env import EnvState, initial_states, reset, step
-from jaxtransfer.rollout import evaluate, rollout
+from jaxtransfer.rollout import diverged, evaluate, rollout
 from jaxtransfer.systems import NAMES, Fault, linearize, make, no_fault, vector_field
 
 RNG = np.random.default_rng(0)
@@ -184,3 +184,18 @@ def test_unknown_names_raise():
         make("pendulm")
     with pytest.raises(ValueError, match="unknown preset 'exact'"):
         make("pendulum", "exact")
+
+
+def test_unstable_fault_is_bounded_and_flagged():
+    env = make("spring_mass", "clean")
+    unstable = Fault(
+        F_A=jnp.asarray([[1.0, 0.0], [0.0, -20.0]], jnp.float32),
+        F_B=jnp.zeros((2, 2), jnp.float32),
+    )
+    zero = lambda params, x: jnp.zeros(1, jnp.float32)  # noqa: E731
+    traj = rollout(env, zero, None, unstable, jnp.asarray([0.5, 0.0], jnp.float32))
+    assert bool(diverged(env, traj))
+    assert np.isfinite(float(traj.reward.sum()))
+    assert float(jnp.abs(traj.x_next).max()) == env.state_bound
+    calm = rollout(env, zero, None, no_fault(2), jnp.asarray([0.5, 0.0], jnp.float32))
+    assert not bool(diverged(env, calm))

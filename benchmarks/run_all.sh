@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Every benchmark figure of results/benchmarks.md, one after the other (they share the
+# machine's cores, so never run two at once), then the summary. About 30 minutes on the
+# 2-core development machine. Needs the bench extra for the SB3 comparison:
+#   .venv/bin/pip install -e ".[bench,brax]"
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export OPENBLAS_NUM_THREADS=1
+PY=${PY:-.venv/bin/python}
+$PY benchmarks/lqr_sweep.py --faults 4096 --scaling --out results/benchmarks/lqr_sweep.json
+$PY benchmarks/rollout_ceiling.py --faults 4096 --out results/benchmarks/rollout_ceiling.json
+$PY benchmarks/mpc_throughput.py --faults 4096 --repeats 1 --out results/benchmarks/mpc_throughput.json
+$PY benchmarks/ppo_throughput.py --system temperature --seeds 1 5 --budget-scale 0.25 \
+    --out results/benchmarks/ppo_throughput.json
+$PY benchmarks/ppo_peers.py --out results/benchmarks/ppo_peers.json
+$PY benchmarks/summarize.py > results/benchmarks.md
