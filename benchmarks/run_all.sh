@@ -12,5 +12,5 @@ $PY benchmarks/rollout_ceiling.py --faults 4096 --out results/benchmarks/rollout
 $PY benchmarks/mpc_throughput.py --faults 4096 --repeats 1 --out results/benchmarks/mpc_throughput.json
 $PY benchmarks/ppo_throughput.py --system temperature --seeds 1 5 --budget-scale 0.25 \
     --out results/benchmarks/ppo_throughput.json
-$PY benchmarks/ppo_peers.py --out results/benchmarks/ppo_peers.json
+$PY benchmarks/ppo_peers.py --system temperature --timesteps 20000 --out results/benchmarks/ppo_peers.json
 $PY benchmarks/summarize.py > results/benchmarks.md
