@@ -136,7 +136,7 @@ def bench_system(name, args):
             jax_means = np.stack(
                 [data[f"returns_{p}"].mean(-1) for p in LQR_POLICIES], -1
             )
-    context = _lqr_context(env, config)
+    context = _lqr_context(env, config, None)
     faults = fault_families.sample("diagonal", env.system, args.faults, 0)
     numpy_times, numpy_means = [], []
     for i in range(args.baseline_faults):
