@@ -210,6 +210,7 @@ def main():
     parser.add_argument("--baseline-faults", type=int, default=4)
     parser.add_argument("--systems", default=",".join(NAMES))
     parser.add_argument("--scaling", action="store_true")
+    parser.add_argument("--scaling-timeout", type=float, default=300.0)
     parser.add_argument(
         "--out", type=Path, default=Path("results/benchmarks/lqr_sweep.json")
     )

@@ -210,6 +210,7 @@ def test_two_host_devices_give_the_same_arrays(tmp_path):
             check=True,
             capture_output=True,
             env=env,
+            timeout=600,  # a hang fails here instead of stalling CI
         )
     one, two = _arrays(tmp_path / "one"), _arrays(tmp_path / "two")
     for key in one:
