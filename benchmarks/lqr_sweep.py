@@ -184,21 +184,20 @@ def scaling(args):
                 "t=time.perf_counter();run_sweep(c, pathlib.Path(d)/'b', progress_fn=None);"
                 "print(time.perf_counter()-t)"
             )
-            out = subprocess.run(
-                [sys.executable, "-c", code],
-                env=env,
-                capture_output=True,
-                text=True,
-                check=True,
-            )
-            rows.append(
-                {
-                    "system": "spring_mass",
-                    "devices": devices,
-                    "faults": faults,
-                    "warm_run_s": round(float(out.stdout.strip().splitlines()[-1]), 3),
-                }
-            )
+            row = {"system": "spring_mass", "devices": devices, "faults": faults}
+            try:
+                out = subprocess.run(
+                    [sys.executable, "-c", code],
+                    env=env,
+                    capture_output=True,
+                    text=True,
+                    check=True,
+                    timeout=args.scaling_timeout,
+                )
+                row["warm_run_s"] = round(float(out.stdout.strip().splitlines()[-1]), 3)
+            except subprocess.TimeoutExpired:
+                row["warm_run_s"] = f"timeout after {args.scaling_timeout} s"
+            rows.append(row)
             print(rows[-1], flush=True)
     return rows
 

@@ -7,7 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 export OPENBLAS_NUM_THREADS=1
 PY=${PY:-.venv/bin/python}
-$PY benchmarks/lqr_sweep.py --faults 4096 --scaling --scaling-timeout 180 --out results/benchmarks/lqr_sweep.json
+$PY benchmarks/lqr_sweep.py --faults 4096 --scaling --scaling-timeout 60 --out results/benchmarks/lqr_sweep.json
 $PY benchmarks/rollout_ceiling.py --faults 4096 --out results/benchmarks/rollout_ceiling.json
 $PY benchmarks/mpc_throughput.py --faults 4096 --repeats 1 --out results/benchmarks/mpc_throughput.json
 $PY benchmarks/ppo_throughput.py --system temperature --seeds 1 5 --budget-scale 0.25 \

@@ -136,7 +136,8 @@ def _parser() -> argparse.ArgumentParser:
         type=_positive,
         default=1,
         help="local devices to shard the fault axis over (default 1; on CPU the "
-        "command creates that many host devices)",
+        "command creates that many host devices; known issue: with 2 CPU host devices "
+        "chunks of 256+ faults stalled on a 2-core machine, small chunks work)",
     )
     sweep.add_argument(
         "--buffer-episodes",
