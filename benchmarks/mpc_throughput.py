@@ -19,8 +19,6 @@ batched program does the fixed worst-case work, so the ratio favours NumPy there
 import argparse
 import json
 import math
-import os
-import platform
 import statistics
 import sys
 import time
@@ -28,6 +26,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from _provenance import machine  # noqa: E402  (benchmarks/ is on sys.path)
 
 from jaxtransfer import faults as fault_families
 from jaxtransfer.control.mpc import (
@@ -338,15 +337,7 @@ def main(argv=None) -> int:
         "fault_family": "diagonal",
         "row": "pi_mpc (plan on the target model, act on it)",
         "systems": rows,
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor(),
-            "cpu_count": os.cpu_count(),
-            "jax": jax.__version__,
-            "devices": [str(d) for d in jax.devices()],
-            "numpy": np.__version__,
-            "python": sys.version.split()[0],
-        },
+        "machine": machine(),
         "commit": git_commit(),
         "command": "python benchmarks/mpc_throughput.py "
         + " ".join(argv or sys.argv[1:]),

@@ -12,15 +12,13 @@ import; otherwise the JSON records ``"sb3": "not installed"``.
 import argparse
 import importlib.util
 import json
-import os
-import platform
 import statistics
 import sys
 import time
 from pathlib import Path
 
 import jax
-import numpy as np
+from _provenance import machine  # noqa: E402  (benchmarks/ is on sys.path)
 
 from jaxtransfer.rl import config_networks, make_train, sb3_config
 from jaxtransfer.systems import NAMES, no_fault
@@ -84,15 +82,7 @@ def main(argv=None) -> int:
         "config": {k: v for k, v in vars(config).items() if not k.startswith("_")},
         "ours": [time_ours(config, seeds, args.repeats) for seeds in args.seeds],
         "sb3": time_sb3(config),
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor(),
-            "cpu_count": os.cpu_count(),
-            "jax": jax.__version__,
-            "devices": [str(d) for d in jax.devices()],
-            "numpy": np.__version__,
-            "python": sys.version.split()[0],
-        },
+        "machine": machine(),
         "commit": git_commit(),
         "command": "python benchmarks/ppo_throughput.py "
         + " ".join(argv or sys.argv[1:]),
