@@ -198,8 +198,9 @@ def _parser() -> argparse.ArgumentParser:
     reproduce.add_argument(
         "--preset",
         default="paper",
-        choices=tuple(tasks.PRESETS),
-        help="'paper': the authors' code settings (default); 'clean': textbook settings",
+        choices=tuple(name for name, p in tasks.PRESETS.items() if not p.noisy),
+        help="'paper': the authors' code settings (default); 'clean': textbook "
+        "settings (the tables have no noisy preset)",
     )
     reproduce.add_argument(
         "--seed",

@@ -64,6 +64,21 @@ class Env:
     angle_wrap = property(lambda self: self.preset.angle_wrap)
     initial_state_source = property(lambda self: self.preset.initial_state_source)
 
+    @functools.cached_property
+    def process_noise_std(self) -> np.ndarray:
+        """``(n,)`` float32 std of the process noise added to every step's state."""
+        return np.float32(self.preset.process_noise) * self.settings.noise_scale
+
+    @functools.cached_property
+    def sensor_noise_std(self) -> np.ndarray:
+        """``(n,)`` float32 std of the noise on every measured state."""
+        return np.float32(self.preset.sensor_noise) * self.settings.noise_scale
+
+    @property
+    def noisy(self) -> bool:
+        """The preset adds process or sensor noise (rollouts then need a key)."""
+        return bool(self.process_noise_std.any() or self.sensor_noise_std.any())
+
     def __repr__(self) -> str:
         return f"Env({self.name!r}, preset={self.preset.name!r})"
 
@@ -73,6 +88,21 @@ class EnvState(NamedTuple):
 
     x: jax.Array
     f_prev: jax.Array
+
+
+def noise_free(env: Env, user: str) -> Env:
+    """``env``, for code that steps it without noise keys (:func:`step`, PPO's
+    training, the adapters).
+
+    Raises:
+        ValueError: naming ``user``, where the preset has noise.
+    """
+    if env.noisy:
+        raise ValueError(
+            f"{user} does not model the {env.preset.name!r} preset's noise; use a "
+            "noise-free preset (paper, clean)"
+        )
+    return env
 
 
 def reset(env: Env, x0: jax.Array) -> EnvState:
@@ -150,6 +180,7 @@ def step_components(
     xs: tuple,
     fs: tuple | None,
     us: tuple,
+    ws: tuple | None = None,
 ) -> tuple[tuple, tuple | None, jax.Array, jax.Array]:
     """:func:`step` on components: every state entry its own array.
 
@@ -163,6 +194,8 @@ def step_components(
         F_A, F_B: ``n`` rows of ``n`` fault entries (:func:`~jaxtransfer.systems.base.fault_entries`).
         xs: ``n`` state components. fs: ``n`` components of ``f_prev`` for the
             lagged trapezoid, ``None`` for RK4. us: ``m`` action components.
+        ws: ``n`` components of process noise added to the integrated state (before
+            the state bound, the angle wrap and the reward), or ``None``.
 
     Returns:
         ``(xs_next, fs_next, reward, terminated)``; ``fs_next`` is ``None`` for RK4.
@@ -186,6 +219,8 @@ def step_components(
             for x, a, b, c, d in zip(xs, k1, k2, k3, k4, strict=True)
         ]
         f_next = None
+    if ws is not None:
+        x_next = [x + w for x, w in zip(x_next, ws, strict=True)]
     bound = env.state_bound
     x_next = [jnp.clip(x, -bound, bound).astype(dtype) for x in x_next]
     i = env.system.angle_index

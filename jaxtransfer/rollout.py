@@ -74,9 +74,9 @@ class Trajectory(NamedTuple):
     """One episode of ``T = episode_steps(env, policy)`` steps.
 
     Attributes:
-        x: ``(T, n)`` state before each step.
+        x: ``(T, n)`` state before each step (as measured, under sensor noise).
         u: ``(T, m)`` action applied (after clipping, if any).
-        x_next: ``(T, n)`` state after each step.
+        x_next: ``(T, n)`` state after each step (as measured).
         reward: ``(T,)``; zero on steps after the episode ended.
         valid: ``(T,)`` bool, the step happened (the episode had not ended before it).
     """
@@ -88,29 +88,55 @@ class Trajectory(NamedTuple):
     valid: jax.Array
 
 
-def _episode_loop(env, act, memory, params, F_A, F_B, xs, period, clip, record):
+def _gaussian(key, index, scales):
+    """``scales[i] * N(0, 1)`` components of step ``index``, drawn from ``key``."""
+    z = jax.random.normal(jax.random.fold_in(key, index), (len(scales),))
+    return tuple(float(s) * z[i] for i, s in enumerate(scales))
+
+
+def _episode_loop(
+    env, act, memory, params, F_A, F_B, xs, period, clip, record, key=None
+):
     """The episode loop on components: ``(final carry, per-step outputs)`` of one scan.
 
     The state is carried as its components (:func:`~jaxtransfer.env.step_components`),
     each an array of one batch shape (``()`` for one episode under ``vmap``), and the
-    fault's entries are split out once, before the scan. ``act(memory, xs, fs) -> (us,
-    memory)`` is the policy on components; ``record(xs, us, xs_next, reward, valid)``
-    gives each step's output. The carry is ``(xs, fs, done, memory, return,
-    hit_bound)``, with ``fs`` the lagged trapezoid's ``f_prev`` (empty for RK4) and
-    ``done`` frozen at ``False`` where the task cannot terminate. ``F_A``, ``F_B``:
-    the fault's entries (:func:`~jaxtransfer.systems.base.fault_entries`).
+    fault's entries are split out once, before the scan. ``act(memory, ys, fs) -> (us,
+    memory)`` is the policy on components of the measured state ``ys``;
+    ``record(ys, us, ys_next, reward, valid)`` gives each step's output. The carry is
+    ``(xs, fs, ys, done, memory, return, hit_bound)``, with ``fs`` the lagged
+    trapezoid's ``f_prev`` (empty for RK4), ``ys`` the current measurement (empty
+    without sensor noise) and ``done`` frozen at ``False`` where the task cannot
+    terminate. ``F_A``, ``F_B``: the fault's entries
+    (:func:`~jaxtransfer.systems.base.fault_entries`). ``key``: the episode's noise
+    key where the preset has noise (:func:`noise_keys`), else ``None``.
+
+    With noise, step ``t`` adds process noise ``w_t`` to the integrated state (before
+    the state bound and the angle wrap) and the policy sees ``y_t = x_t + v_t``;
+    ``w_t`` and ``v_t`` are the ``t``-th draws of two streams of ``key``, so every
+    policy run with the same key meets the same noise (common random numbers).
     """
     lagged = env.integrator == "lagged_trapezoid"
     terminates = bool(env.termination_bounds)
     bound = env.state_bound
+    process, sensor = env.process_noise_std, env.sensor_noise_std
+    disturbed, sensed = bool(process.any()), bool(sensor.any())
+    if env.noisy:
+        process_key, sensor_key = jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
+
+    def measure(xs, index):  # y_t = x_t + v_t
+        vs = _gaussian(sensor_key, index, sensor)
+        return tuple(x + v for x, v in zip(xs, vs, strict=True))
 
     def one_step(carry, index):
-        xs, fs, done, memory, total, hit = carry
-        us, memory = act(memory, xs, fs if lagged else None)
+        xs, fs, ys, done, memory, total, hit = carry
+        ys = ys if sensed else xs
+        us, memory = act(memory, ys, fs if lagged else None)
         if clip:
             us = tuple(jnp.clip(u, -env.action_limit, env.action_limit) for u in us)
+        ws = _gaussian(process_key, index, process) if disturbed else None
         xs_next, fs_next, reward, terminated = step_components(
-            env, params, F_A, F_B, xs, fs if lagged else None, us
+            env, params, F_A, F_B, xs, fs if lagged else None, us, ws
         )
         fs_next = fs_next if lagged else ()
         if terminates:  # frozen once done; without a termination nothing ends early
@@ -126,25 +152,37 @@ def _episode_loop(env, act, memory, params, F_A, F_B, xs, period, clip, record):
             valid = jnp.ones(shape, bool)
         out_of_bounds = [jnp.abs(c) >= bound for c in xs_next]
         hit = functools.reduce(jnp.logical_or, out_of_bounds, hit)
-        carry = (xs_next, fs_next, done, memory, total + reward, hit)
-        return carry, record(xs, us, xs_next, reward, valid)
+        ys_next = measure(xs_next, index + 1) if sensed else xs_next
+        carry = (xs_next, fs_next, ys_next if sensed else (), done, memory)
+        carry = (*carry, total + reward, hit)
+        return carry, record(ys, us, ys_next, reward, valid)
 
     shape = jnp.shape(xs[0])
     false = jnp.zeros(shape, bool)
     fs = tuple(jnp.zeros_like(x) for x in xs) if lagged else ()
-    init = (xs, fs, false, memory, jnp.zeros(shape, jnp.float32), false)
+    ys = measure(xs, 0) if sensed else ()
+    init = (xs, fs, ys, false, memory, jnp.zeros(shape, jnp.float32), false)
     steps = -(-env.episode_length // period) * period
     unroll = UNROLL.get(env.integrator, 1)
     return jax.lax.scan(one_step, init, jnp.arange(steps), unroll=unroll)
 
 
-def _scan_episode(env, policy, policy_params, params, fault, x0, clip, record):
+def _scan_episode(env, policy, policy_params, params, fault, x0, clip, record, key):
     """One episode (``x0: (n,)``) through :func:`_episode_loop`; ``vmap`` it.
 
     A plain policy marked :func:`batch_last` takes :func:`_batch_last_episode`, which
-    lays the batch out the other way round under ``vmap``.
+    lays the batch out the other way round under ``vmap`` (noise-free presets only).
+
+    Raises:
+        ValueError: for a preset with noise and no ``key``.
     """
-    if getattr(policy, "batch_last", False) and params is None:
+    if env.noisy and key is None:
+        raise ValueError(
+            f"the {env.preset.name!r} preset has noise: pass key= (one per episode, "
+            "jaxtransfer.rollout.noise_keys)"
+        )
+    key = key if env.noisy else None
+    if getattr(policy, "batch_last", False) and params is None and key is None:
         return _batch_last_episode(env, policy, clip, record)(policy_params, fault, x0)
     policy = as_stateful(policy)
     params = env.system.nominal_params if params is None else params
@@ -160,7 +198,7 @@ def _scan_episode(env, policy, policy_params, params, fault, x0, clip, record):
     F_A, F_B = fault_entries(fault)
     xs = split(start.x)
     return _episode_loop(
-        env, act, memory, params, F_A, F_B, xs, policy.period, clip, record
+        env, act, memory, params, F_A, F_B, xs, policy.period, clip, record, key
     )
 
 
@@ -273,15 +311,18 @@ def rollout(
     params: Params | None = None,
     *,
     clip: bool = True,
+    key: jax.Array | None = None,
 ) -> Trajectory:
     """Run one episode of ``policy`` on the faulted system from ``x0: (n,)``.
 
     After the episode ends the state is frozen and rewards are masked to zero, so the
-    scan has a static length and the return is ``trajectory.reward.sum()``.
+    scan has a static length and the return is ``trajectory.reward.sum()``. Under a
+    preset with noise, ``key`` is the episode's noise key (:func:`noise_keys`) and
+    ``x``, ``x_next`` are the measured states, what a controller would record.
     """
 
     _, (xs, us, xs_next, reward, valid) = _scan_episode(
-        env, policy, policy_params, params, fault, x0, clip, _record_steps
+        env, policy, policy_params, params, fault, x0, clip, _record_steps, key
     )
     return Trajectory(join(xs), join(us), join(xs_next), reward, valid)
 
@@ -297,6 +338,7 @@ def episode_return(
     params: Params | None = None,
     *,
     clip: bool = True,
+    key: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """``(return, diverged)`` of one episode, accumulated in the scan's carry.
 
@@ -305,7 +347,7 @@ def episode_return(
     state hit ``env.state_bound`` (an unstable closed loop).
     """
     (*_, total, hit), _ = _scan_episode(
-        env, policy, policy_params, params, fault, x0, clip, _record_nothing
+        env, policy, policy_params, params, fault, x0, clip, _record_nothing, key
     )
     return total, hit
 
@@ -332,13 +374,37 @@ def episode_returns(
     params: Params | None = None,
     *,
     clip: bool = True,
+    keys: jax.Array | None = None,
 ) -> jax.Array:
-    """Undiscounted returns ``(N,)`` of episodes from each of ``x0s: (N, n)``."""
-    run = lambda x0: episode_return(  # noqa: E731
-        env, policy, policy_params, fault, x0, params, clip=clip
+    """Undiscounted returns ``(N,)`` of episodes from each of ``x0s: (N, n)``
+    (``keys: (N,)``, one per episode, under a preset with noise)."""
+    run = lambda x0, key: episode_return(  # noqa: E731
+        env, policy, policy_params, fault, x0, params, clip=clip, key=key
     )
-    return jax.vmap(run)(x0s)[0]
+    return jax.vmap(run)(x0s, keys)[0]
 
 
 evaluate = jax.jit(episode_returns, static_argnums=(0, 1), static_argnames=("clip",))
 """Jitted :func:`episode_returns`; ``vmap`` it over a batch of faults for sweeps."""
+
+
+NOISE_STREAMS = {"evaluation": 0, "buffer": 1, "source": 2, "forecast": 3, "refine": 4}
+"""The noise streams of a sweep: each set of episodes draws from its own."""
+
+
+def noise_keys(
+    env: Env, seed: int, stream: str, count: int, index: jax.Array | int = 0
+) -> jax.Array | None:
+    """``(count,)`` episode noise keys of ``stream`` for fault ``index`` (``None`` for a
+    noise-free preset, which needs none).
+
+    Episode ``e`` of fault ``i`` gets ``fold_in(fold_in(fold_in(key(seed), 100 + s),
+    i), e)`` with ``s = NOISE_STREAMS[stream]``, apart from the streams of the faults,
+    the initial states and PPO (``fold_in`` 0 to 4). Every policy evaluated on the same fault and episode meets the
+    same noise, so their returns compare paired.
+    """
+    if not env.noisy:
+        return None
+    base = jax.random.fold_in(jax.random.key(seed), 100 + NOISE_STREAMS[stream])
+    base = jax.random.fold_in(base, index)
+    return jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.arange(count))

@@ -17,6 +17,8 @@ The presets:
 - ``clean``: the same tasks with a textbook integrator (RK4, zero-order hold), angles
   wrapped to ``[-pi, pi)``, initial states from ``jax.random``, receding-horizon MPC
   with every action clipped, and PPO time limits that bootstrap.
+- ``noisy``: ``clean`` with process and sensor noise of 1 % of each state's
+  :attr:`Settings.noise_scale` (half its initial range) per step and per measurement.
 
 ``jaxtransfer settings --system NAME`` prints a system's settings.
 """
@@ -89,6 +91,13 @@ class Preset:
     """The paper's tables identify ``P_s`` and ``P_t`` from episodes that start at
     the first evaluation states, as the authors' did (``True``); ``False`` holds them
     out. Sweeps always hold them out."""
+    process_noise: float = 0.0
+    """Std of the Gaussian noise added to each state after every step, as a fraction
+    of the system's :attr:`Settings.noise_scale`."""
+    sensor_noise: float = 0.0
+    """Std of the Gaussian noise on every state a controller measures (and records
+    for identification), as a fraction of :attr:`Settings.noise_scale`; rewards,
+    terminations and the dynamics see the true state."""
 
     def __post_init__(self):
         _one_of("integrator", self.integrator, INTEGRATORS)
@@ -97,9 +106,18 @@ class Preset:
         )
         _one_of("angle_wrap", self.angle_wrap, ANGLE_WRAPS)
         _one_of("mpc_mode", self.mpc_mode, MPC_MODES)
+        for name in ("process_noise", "sensor_noise"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
+
+    @property
+    def noisy(self) -> bool:
+        """The preset adds process or sensor noise."""
+        return self.process_noise > 0 or self.sensor_noise > 0
 
 
-# The two presets side by side, field for field (deliberately spelt out in full).
+# The presets side by side, field for field (deliberately spelt out in full).
 PRESETS: dict[str, Preset] = {
     "paper": Preset(
         name="paper",
@@ -120,6 +138,18 @@ PRESETS: dict[str, Preset] = {
         mpc_clip=True,
         ppo_bootstrap_time_limit=True,
         identify_from_eval_states=False,
+    ),
+    "noisy": Preset(
+        name="noisy",
+        integrator="rk4",
+        initial_state_source="jax",
+        angle_wrap="pi",
+        mpc_mode="first",
+        mpc_clip=True,
+        ppo_bootstrap_time_limit=True,
+        identify_from_eval_states=False,
+        process_noise=0.01,
+        sensor_noise=0.01,
     ),
 }
 
@@ -164,6 +194,11 @@ class Settings:
     """The one fault the paper applied (``(n, n)`` float32 matrices), if any."""
     title: str | None = None
     """A display name for figures; the system's name by default."""
+    noise_scale: tuple[float, ...] | None = None
+    """``(n,)`` the scale of each state's noise under a noisy preset
+    (:attr:`Preset.process_noise`, :attr:`Preset.sensor_noise`); ``None``: half the
+    width of each state's initial range (a state that starts at a fixed value then
+    gets none)."""
 
     def __post_init__(self):
         if not isinstance(self.episode_length, int) or self.episode_length < 1:
@@ -219,10 +254,20 @@ def _checked(system: System, settings: Settings) -> Settings:
         raise ValueError(
             f"{system.name}: paper_fault must have (n, n) = ({n}, {n}) F_A, F_B"
         )
+    scale = settings.noise_scale
+    if scale is None:
+        scale = [(hi - lo) / 2 for lo, hi in zip(settings.x0_low, settings.x0_high)]
+    scale = np.asarray(scale, np.float32)
+    if scale.shape != (n,) or not (np.all(np.isfinite(scale)) and np.all(scale >= 0)):
+        raise ValueError(
+            f"{system.name}: noise_scale must be {n} finite numbers >= 0, got "
+            f"{settings.noise_scale!r}"
+        )
     return dataclasses.replace(
         settings,
         Q=_weight(f"{system.name}: Q", settings.Q, n),
         R=_weight(f"{system.name}: R", settings.R, m),
+        noise_scale=scale,
     )
 
 

@@ -43,6 +43,11 @@ def test_reproduce_lqr_one_system(tmp_path):
         (["reproduce", "--systems", "cartpol"], "unknown system 'cartpol'"),
         (["reproduce", "--tables", "lqrr"], "unknown table 'lqrr'"),
         (["reproduce", "--preset", "exact"], "invalid choice: 'exact'"),
+        (["reproduce", "--preset", "noisy"], "invalid choice: 'noisy'"),
+        (
+            ["sweep", "--controller", "ppo", "--preset", "noisy"],
+            "the ppo controller does not model the 'noisy' preset's noise",
+        ),
         (["reproduce", "--seed", "x"], "invalid int value"),
         (["sweep-everything"], "invalid choice"),
         (["sweep", "--strategy", "selected"], "chooses among the candidates chosen"),

@@ -123,7 +123,7 @@ class BraxEnv(Env):
         fault: Fault | None = None,
         params: Params | None = None,
     ):
-        self.env = make(system, preset)
+        self.env = sim.noise_free(make(system, preset), "the brax adapter")
         n = self.env.system.state_dim
         self.fault = no_fault(n) if fault is None else fault
         for name in ("F_A", "F_B"):

@@ -60,7 +60,7 @@ class GymnasiumEnv(gymnasium.Env):
         fault: Fault | None = None,
         params: Params | None = None,
     ):
-        self.sim = make(system, preset)
+        self.sim = sim.noise_free(make(system, preset), "the gymnasium adapter")
         n, m = self.sim.system.state_dim, self.sim.system.action_dim
         fault = no_fault(n) if fault is None else fault
         for part in ("F_A", "F_B"):

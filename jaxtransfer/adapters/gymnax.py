@@ -104,7 +104,7 @@ class GymnaxEnv:
     """
 
     def __init__(self, system: str, preset: str = "paper"):
-        self.env = make(system, preset)
+        self.env = sim.noise_free(make(system, preset), "the gymnax adapter")
 
     @property
     def name(self) -> str:

@@ -72,11 +72,15 @@ def episodes(
     x0s: jax.Array,
     *,
     clip: bool = True,
+    keys: jax.Array | None = None,
 ) -> Trajectory:
-    """Episodes of ``policy`` on ``fault`` from ``x0s: (E, n)``: ``(E, T, ...)``."""
+    """Episodes of ``policy`` on ``fault`` from ``x0s: (E, n)``: ``(E, T, ...)``
+    (``keys: (E,)``: their noise keys under a noisy preset)."""
     return jax.vmap(
-        lambda x0: rollout(env, policy, policy_params, fault, x0, clip=clip)
-    )(x0s)
+        lambda x0, key: rollout(
+            env, policy, policy_params, fault, x0, clip=clip, key=key
+        )
+    )(x0s, keys)
 
 
 def fit_episodes(
@@ -87,10 +91,11 @@ def fit_episodes(
     x0s: jax.Array,
     *,
     clip: bool = True,
+    keys: jax.Array | None = None,
 ):
     """``(A_hat, B_hat, FitDiagnostics)`` from episodes of ``policy`` on ``fault``
-    started at ``x0s: (E, n)``."""
-    runs = episodes(env, policy, policy_params, fault, x0s, clip=clip)
+    started at ``x0s: (E, n)`` (``keys``: as :func:`episodes`)."""
+    runs = episodes(env, policy, policy_params, fault, x0s, clip=clip, keys=keys)
     return fit_linear_core(*flatten_episodes(runs), env.dt)
 
 
@@ -101,12 +106,14 @@ def source_model(
     x0s: jax.Array,
     *,
     clip: bool = True,
+    keys: jax.Array | None = None,
 ) -> SourceModel:
-    """:class:`SourceModel` of ``env`` from ``pi_s``'s episodes on ``P_s`` at ``x0s``."""
+    """:class:`SourceModel` of ``env`` from ``pi_s``'s episodes on ``P_s`` at ``x0s``
+    (``keys``: as :func:`episodes`)."""
     A, B = linearize(env.system)
     nominal = no_fault(env.system.state_dim)
     A_hat, B_hat, fit = fit_episodes(
-        env, policy, policy_params, nominal, x0s, clip=clip
+        env, policy, policy_params, nominal, x0s, clip=clip, keys=keys
     )
     return SourceModel(A=A, B=B, A_hat=A_hat, B_hat=B_hat, fit=fit)
 
@@ -186,16 +193,20 @@ def adapt(
     *,
     clip: bool = True,
     steps: int = 0,
+    keys: jax.Array | None = None,
 ) -> Adaptation:
-    """Identify ``P_t`` from ``pi_s``'s episodes at ``x0s_buffer: (E_b, n)`` and build
-    both transforms; ``steps > 0`` keeps only the buffer's first ``steps`` transitions
-    (episode by episode).
+    """Identify ``P_t`` from ``pi_s``'s episodes at ``x0s_buffer: (E_b, n)`` (``keys:
+    (E_b,)``, their noise keys under a noisy preset) and build both transforms;
+    ``steps > 0`` keeps only the buffer's first ``steps`` transitions (episode by
+    episode).
 
     The estimated fault falls back to the identity where the fit leaves it non-finite
     (a rank-deficient buffer), so the transforms built from it stay finite.
     """
     A_t, B_t = matmul(fault.F_A, source.A), matmul(fault.F_B, source.B)
-    buffer = episodes(env, policy, policy_params, fault, x0s_buffer, clip=clip)
+    buffer = episodes(
+        env, policy, policy_params, fault, x0s_buffer, clip=clip, keys=keys
+    )
     if steps:
         taken = jnp.cumsum(buffer.valid.reshape(-1)).reshape(buffer.valid.shape)
         buffer = buffer._replace(valid=buffer.valid & (taken <= steps))

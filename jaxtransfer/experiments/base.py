@@ -40,6 +40,9 @@ class Experiment(NamedTuple):
             ``summary.json``, or ``None``.
         settings: ``settings(env, config) -> dict`` of the controller's resolved
             settings, recorded beside results, or ``None``.
+        noise: every rollout of ``context`` and ``per_fault`` gets its noise keys
+            (:func:`~jaxtransfer.rollout.noise_keys`), so the controller runs under
+            presets with noise; others refuse them.
     """
 
     policies: tuple[str, ...]
@@ -49,6 +52,7 @@ class Experiment(NamedTuple):
     extras: Callable[[Env, Any], dict] | None = None
     summary: Callable[[dict], dict] | None = None
     settings: Callable[[Env, Any], dict] | None = None
+    noise: bool = False
 
 
 CONTROLLERS: dict[str, Experiment] = {}

@@ -100,6 +100,13 @@ class SweepConfig:
     def __post_init__(self):
         env = tasks.make(self.system, self.preset)  # validates both names
         experiment = get_controller(self.controller)
+        if env.noisy and not experiment.noise:
+            noisy = [c for c, e in _controllers().items() if e.noise]
+            raise ValueError(
+                f"the {self.controller} controller does not model the "
+                f"{self.preset!r} preset's noise; use a noise-free preset or the "
+                f"{'/'.join(noisy)} controller"
+            )
         for name in (
             "faults",
             "chunk_size",

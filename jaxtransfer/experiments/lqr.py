@@ -23,7 +23,7 @@ from jaxtransfer.experiments.adaptation import adapt, source_model, start_states
 from jaxtransfer.experiments.base import CLASSICAL_POLICIES as POLICIES
 from jaxtransfer.experiments.base import Experiment
 from jaxtransfer.faults import Fault
-from jaxtransfer.rollout import episode_return
+from jaxtransfer.rollout import episode_return, noise_keys
 from jaxtransfer.systems.base import linearize
 from jaxtransfer.transform import Transform, make_transformed_policy
 
@@ -42,8 +42,8 @@ transformed_feedback = make_transformed_policy(linear_feedback)
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _source_model(env: Env, K_s: jax.Array, x0s: jax.Array):
-    return source_model(env, linear_feedback, K_s, x0s)
+def _source_model(env: Env, K_s: jax.Array, x0s: jax.Array, keys: jax.Array | None):
+    return source_model(env, linear_feedback, K_s, x0s, keys=keys)
 
 
 def context(env: Env, config, folder: Path | None) -> dict:
@@ -52,7 +52,12 @@ def context(env: Env, config, folder: Path | None) -> dict:
     A_s, B_s = linearize(env.system)
     K_s, _, _ = lqr(A_s, B_s, env.Q, env.R)
     x0s, x0s_buffer = start_states(env, config)
-    source = _source_model(env, K_s, x0s_buffer[: config.source_episodes])
+    source = _source_model(
+        env,
+        K_s,
+        x0s_buffer[: config.source_episodes],
+        noise_keys(env, config.seed, "source", config.source_episodes),
+    )
     x0s_forecast = strategies.forecast_states(
         env, config.forecast_episodes, config.seed
     )
@@ -70,11 +75,19 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
     flags of :data:`POLICIES`, the designs' validity, identification diagnostics.
 
     The oracle is valid where its design is stabilising and its own episodes stayed
-    bounded (``oracle_design_stabilising`` keeps the first half alone)."""
+    bounded (``oracle_design_stabilising`` keeps the first half alone). Under a noisy
+    preset every policy meets the same noise on the same evaluation episode."""
     K_s, x0s, source = context["K_s"], context["x0s"], context["source"]
     buffer = context["x0s_buffer"][: config.buffer_episodes]
     adaptation = adapt(
-        env, linear_feedback, K_s, source, fault, buffer, steps=config.buffer_steps
+        env,
+        linear_feedback,
+        K_s,
+        source,
+        fault,
+        buffer,
+        steps=config.buffer_steps,
+        keys=noise_keys(env, config.seed, "buffer", config.buffer_episodes, index),
     )
     A_design = jnp.stack([adaptation.A_t, adaptation.A_t_hat])
     B_design = jnp.stack([adaptation.B_t, adaptation.B_t_hat])
@@ -86,8 +99,12 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
     transforms = [none, adaptation.known, adaptation.identified, none, none]
     gains = jnp.stack([K_s, K_s, K_s, K_design[0], K_design[1]])
     params = (gains, jax.tree.map(lambda *a: jnp.stack(a), *transforms))
-    run = lambda p, x0: episode_return(env, transformed_feedback, p, fault, x0)  # noqa: E731
-    returns, hit_bound = jax.vmap(jax.vmap(run, (None, 0)), (0, None))(params, x0s)
+    keys = noise_keys(env, config.seed, "evaluation", x0s.shape[0], index)
+    run = lambda p, x0, key: episode_return(  # noqa: E731
+        env, transformed_feedback, p, fault, x0, key=key
+    )
+    episodes = jax.vmap(run, (None, 0, 0))
+    returns, hit_bound = jax.vmap(episodes, (0, None, None))(params, x0s, keys)
     hit_bound = hit_bound.any(-1)
     out = {f"returns_{name}": returns[i] for i, name in enumerate(POLICIES)}
     out |= {f"diverged_{name}": hit_bound[i] for i, name in enumerate(POLICIES)}
@@ -120,4 +137,5 @@ EXPERIMENT = Experiment(
     per_fault=per_fault,
     options=STRATEGY_OPTIONS,
     summary=summary,
+    noise=True,
 )

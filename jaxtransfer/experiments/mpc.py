@@ -21,7 +21,7 @@ from jaxtransfer.experiments.adaptation import adapt, source_model, start_states
 from jaxtransfer.experiments.base import CLASSICAL_POLICIES as POLICIES
 from jaxtransfer.experiments.base import Experiment
 from jaxtransfer.faults import Fault, no_fault
-from jaxtransfer.rollout import episode_return
+from jaxtransfer.rollout import episode_return, noise_keys
 from jaxtransfer.transform import make_transformed_policy
 
 
@@ -36,7 +36,8 @@ def _source_model(env: Env, config, C: jax.Array, x0s: jax.Array):
     settings = planner_config(env, config)
     model = mpc_model(env, no_fault(env.system.state_dim), C=C)
     policy = make_mpc_policy(env, settings)
-    return source_model(env, policy, model, x0s, clip=settings.clip)
+    keys = noise_keys(env, config.seed, "source", x0s.shape[0])
+    return source_model(env, policy, model, x0s, clip=settings.clip, keys=keys)
 
 
 def context(env: Env, config, folder: Path | None) -> dict:
@@ -51,8 +52,8 @@ def context(env: Env, config, folder: Path | None) -> dict:
 def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -> dict:
     """Per-fault results (one fault; ``vmap`` it): ``(E,)`` returns and divergence
     flags of :data:`POLICIES`, identification diagnostics and residuals. The oracle
-    is valid where its own episodes stayed bounded."""
-    del index
+    is valid where its own episodes stayed bounded. Under a noisy preset every policy
+    meets the same noise on the same evaluation episode."""
     settings = planner_config(env, config)
     x0s, C, source = context["x0s"], context["C"], context["source"]
     policy = make_mpc_policy(env, settings)
@@ -66,13 +67,15 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
         fault,
         context["x0s_buffer"][: config.buffer_episodes],
         clip=settings.clip,
+        keys=noise_keys(env, config.seed, "buffer", config.buffer_episodes, index),
     )
+    keys = noise_keys(env, config.seed, "evaluation", x0s.shape[0], index)
 
     def episodes(policy, policy_params):
-        run = lambda x0: episode_return(  # noqa: E731
-            env, policy, policy_params, fault, x0, clip=settings.clip
+        run = lambda x0, key: episode_return(  # noqa: E731
+            env, policy, policy_params, fault, x0, clip=settings.clip, key=key
         )
-        returns, hit = jax.vmap(run)(x0s)
+        returns, hit = jax.vmap(run)(x0s, keys)
         return returns, hit.any()
 
     runs = {
@@ -104,4 +107,5 @@ EXPERIMENT = Experiment(
     per_fault=per_fault,
     options=("mpc_planner",),
     settings=settings,
+    noise=True,
 )

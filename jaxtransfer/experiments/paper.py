@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtransfer import tasks
+from jaxtransfer.env import noise_free
 from jaxtransfer.experiments import ppo
 from jaxtransfer.experiments.base import controller
 from jaxtransfer.experiments.config import SweepConfig
@@ -27,7 +28,8 @@ def paper_config(system: str, controller_name: str, preset: str, seed: int, **fi
     Identification reuses the first evaluation states where the preset says the
     authors' tables did (``identify_from_eval_states``); sweeps hold them out.
     """
-    held_out = not tasks.make(system, preset).preset.identify_from_eval_states
+    env = noise_free(tasks.make(system, preset), "the paper's tables")
+    held_out = not env.preset.identify_from_eval_states
     fields = {"held_out_buffer": held_out, **fields}
     if controller_name == "lqr":  # the tables print no strategy beyond the paper's
         fields.setdefault("strategy", "none")

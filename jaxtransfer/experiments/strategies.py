@@ -39,7 +39,7 @@ from jaxtransfer.control.ilqr import box_qp
 from jaxtransfer.env import Env, sample_initial_states
 from jaxtransfer.faults import Fault
 from jaxtransfer.identify import fit_fault_core
-from jaxtransfer.rollout import AnyPolicy, Trajectory, episode_return
+from jaxtransfer.rollout import AnyPolicy, Trajectory, episode_return, noise_keys
 from jaxtransfer.transform import Transform, apply
 
 CANDIDATES = ("plain", "executed", "nonlinear", "ce", "refined")
@@ -140,12 +140,14 @@ def refine_transform(
     *,
     steps: int = 10,
     learning_rate: float = 0.05,
+    keys: jax.Array | None = None,
 ) -> Transform:
     """``(S, M)`` after ``steps`` of Adam ascent on the mean return of the transformed
-    policy on the model ``(nominal system, model)`` from ``x0s``, starting at
-    ``transform``. The action limit is a straight-through clip (the forward pass clips,
-    the gradient passes through), so saturated steps still teach; the step size is
-    relative to ``max(|S|, |M|)``."""
+    policy on the model ``(nominal system, model)`` from ``x0s`` (``keys``: their noise
+    keys under a noisy preset, the same at every step), starting at ``transform``. The
+    action limit is a straight-through clip (the forward pass clips, the gradient
+    passes through), so saturated steps still teach; the step size is relative to
+    ``max(|S|, |M|)``."""
     limit = env.action_limit
 
     def policy(policy_params, x):
@@ -154,10 +156,10 @@ def refine_transform(
         return u + jax.lax.stop_gradient(jnp.clip(u, -limit, limit) - u)
 
     def loss(t):
-        run = lambda x0: episode_return(  # noqa: E731
-            env, policy, (source_params, t), model, x0, clip=False
+        run = lambda x0, key: episode_return(  # noqa: E731
+            env, policy, (source_params, t), model, x0, clip=False, key=key
         )
-        returns, _ = jax.vmap(run)(x0s)
+        returns, _ = jax.vmap(run)(x0s, keys)
         return -jnp.mean(returns)
 
     scale = jnp.maximum(jnp.max(jnp.abs(transform.S)), jnp.max(jnp.abs(transform.M)))
@@ -218,14 +220,23 @@ class Forecast(NamedTuple):
 
 
 def forecast(
-    env: Env, policy: AnyPolicy, policy_params, models: Fault, x0s: jax.Array
+    env: Env,
+    policy: AnyPolicy,
+    policy_params,
+    models: Fault,
+    x0s: jax.Array,
+    keys: jax.Array | None = None,
 ) -> Forecast:
     """Roll ``policy`` out from ``x0s: (K, n)`` on the nominal system under each of
     ``models`` (a ``Fault`` batch ``(1 + B, n, n)``: the main fit, then the
     bootstrap refits), with the action limit and the task's reward: a
-    :class:`Forecast`."""
-    run = lambda model, x0: episode_return(env, policy, policy_params, model, x0)[0]  # noqa: E731
-    returns = jax.vmap(lambda model: jax.vmap(lambda x0: run(model, x0))(x0s))(models)
+    :class:`Forecast`. Under a noisy preset the model has the preset's noise, drawn
+    from ``keys: (K,)``, the same for every model."""
+    run = lambda model, x0, key: episode_return(  # noqa: E731
+        env, policy, policy_params, model, x0, key=key
+    )[0]
+    per_model = lambda model: jax.vmap(run, (None, 0, 0))(model, x0s, keys)  # noqa: E731
+    returns = jax.vmap(per_model)(models)
     return Forecast(returns=returns[0], draws=returns[1:].mean(-1))
 
 
@@ -299,7 +310,8 @@ class GateSettings(NamedTuple):
 
 def forecast_states(env: Env, count: int, seed: int) -> jax.Array:
     """``(count, n)`` fresh initial states for forecasts, from their own stream (apart
-    from the evaluation and buffer states)."""
+    from the evaluation and buffer states). Their noise keys are ``"forecast"``'s
+    (:func:`~jaxtransfer.rollout.noise_keys`)."""
     key = jax.random.fold_in(jax.random.key(seed), 2)
     return sample_initial_states(env, key, (count,))
 
@@ -314,8 +326,13 @@ def run_strategies(
     buffer: Trajectory,
     key: jax.Array,
     gate: GateSettings,
+    noise: tuple[jax.Array, jax.Array] | None = None,
 ) -> dict[str, jax.Array]:
     """Evaluate, forecast and gate the ``candidates`` on one fault (``vmap`` it).
+
+    ``key`` draws the bootstrap; ``noise``, under a noisy preset, is ``(keys: (E,),
+    keys: (K,))``: the noise of the evaluation episodes (those the experiment's own
+    policies met) and of the forecasts.
 
     Returns:
         per candidate without a ``realised`` evaluation, ``returns_<name>: (E,)`` and
@@ -330,14 +347,15 @@ def run_strategies(
         ``residual``.
     """
     episodes = x0s.shape[0]
+    eval_keys, forecast_keys = (None, None) if noise is None else noise
 
     def realise(candidate: Candidate):
         if candidate.realised is not None:
             return candidate.realised
-        run = lambda x0: episode_return(
-            env, candidate.policy, candidate.params, fault, x0
-        )  # noqa: E731
-        returns, hit = jax.vmap(run)(x0s)
+        run = lambda x0, k: episode_return(  # noqa: E731
+            env, candidate.policy, candidate.params, fault, x0, key=k
+        )
+        returns, hit = jax.vmap(run)(x0s, eval_keys)
         return returns, hit.any()
 
     estimate, fit = structured_estimate(env, buffer)
@@ -354,7 +372,7 @@ def run_strategies(
     forecasts, realised = {}, {}
     for name, candidate in {"source": source, **candidates}.items():
         forecasts[name] = forecast(
-            env, candidate.policy, candidate.params, models, x0s_forecast
+            env, candidate.policy, candidate.params, models, x0s_forecast, forecast_keys
         )
         low, high = interval(forecasts[name], episodes, gate.width)
         out |= {
@@ -413,7 +431,15 @@ def for_lqr(env, config, context, fault, index, adaptation, K_ce, realised):
     from jaxtransfer.transform import make_transformed_policy
 
     names = chosen(config)
-    K_s = context["K_s"]
+    K_s, seed = context["K_s"], config.seed
+    buffer_states = context["x0s_buffer"][: config.buffer_episodes]
+    noise = None
+    if env.noisy:
+        episodes, forecasts = context["x0s"].shape[0], config.forecast_episodes
+        noise = (
+            noise_keys(env, seed, "evaluation", episodes, index),
+            noise_keys(env, seed, "forecast", forecasts, index),
+        )
     limit = env.action_limit
     transformed = make_transformed_policy(linear_feedback)
     identified = adaptation.identified
@@ -450,8 +476,9 @@ def for_lqr(env, config, context, fault, index, adaptation, K_ce, realised):
                     K_s,
                     identified,
                     estimate,
-                    context["x0s_buffer"][: config.buffer_episodes],
+                    buffer_states,
                     steps=config.refine_steps,
+                    keys=noise_keys(env, seed, "refine", len(buffer_states), index),
                 ),
             ),
         ),
@@ -468,6 +495,7 @@ def for_lqr(env, config, context, fault, index, adaptation, K_ce, realised):
         adaptation.buffer,
         key,
         gate_settings(config),
+        noise,
     )
     if "selected" not in names:
         out = {k: v for k, v in out.items() if "selected" not in k}

@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from jaxtransfer import tasks
-from jaxtransfer.env import Env
+from jaxtransfer.env import Env, noise_free
 from jaxtransfer.rl.policies import Networks, make_networks
 
 
@@ -68,7 +68,7 @@ class PPOConfig:
     authors' SB3 runs; ``True`` for ``clean``)."""
 
     def __post_init__(self):
-        tasks.make(self.system, self.preset)  # names both in its error
+        noise_free(tasks.make(self.system, self.preset), "PPO")  # names both
         for name in (
             "total_timesteps",
             "n_steps",
