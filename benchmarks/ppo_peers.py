@@ -5,9 +5,13 @@ with the authors' SB3 settings (``sb3_config``) on a reduced budget, in one proc
 
 - **ours**: ``jax.jit(jax.vmap(make_train(config)))`` over 1 and 5 seeds; compile
   timed apart (``compile_s``), then the median of ``--repeats`` calls.
-- **SB3**: ``stable_baselines3.PPO`` (torch, CPU) on a gymnasium port of the system
-  (NumPy; checked against ``jaxtransfer.env.step`` before timing). One timed
-  ``learn`` call; ``"not installed"`` without ``stable_baselines3``/``gymnasium``.
+- **SB3**: ``stable_baselines3.PPO`` (torch, CPU) on the library's gymnasium adapter
+  (``jaxtransfer.adapters.gymnasium``, one jitted ``env.step`` per call), as an SB3
+  user would train. One timed ``learn`` call; ``"not installed"`` without
+  ``stable_baselines3``/``gymnasium``. The adapter's own rate is measured alone
+  (``adapter_env_steps_per_s``) and ``env_share_of_run`` is the share of SB3's time
+  it accounts for, so the ratio can be read without it (``ppo_sb3.py`` gives SB3 a
+  NumPy port of the paper preset instead, the cheapest env it could have).
 - **brax**: ``brax.training.agents.ppo.train`` on ``jaxtransfer.adapters.brax``
   with ``ppo_kwargs(config, num_envs)`` (the same rollout and minibatch sizes), at
   ``num_envs = 1`` and a vectorised setting. brax's ``training/sps`` of each
@@ -49,9 +53,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtransfer import linearize, no_fault
+from jaxtransfer import no_fault
 from jaxtransfer._io import git_commit, machine, write_atomic
-from jaxtransfer.env import reset, step
+from jaxtransfer.env import reset
 from jaxtransfer.rl import config_networks, make_train, sb3_config
 from jaxtransfer.rl.ppo import (
     EPISODE_WINDOW,
@@ -248,64 +252,26 @@ def update_breakdown(config, ours: list[dict], repeats: int, flops: dict) -> lis
 
 
 def make_gym_env(config):
-    """A gymnasium env of a linear system, in NumPy float32, the preset's rules."""
-    import gymnasium
+    """The library's gymnasium adapter on the config's system and preset (source
+    dynamics): what an SB3 user trains on (``jaxtransfer.adapters.gymnasium``)."""
+    from jaxtransfer.adapters.gymnasium import GymnasiumEnv
 
-    env = config.env
-    A, B = (np.asarray(M, np.float32) for M in linearize(env.system))
-    Q = np.asarray(env.Q, np.float32)
-    low = np.asarray(env.x0_low, np.float32)
-    high = np.asarray(env.x0_high, np.float32)
-    dt, limit, bound = np.float32(env.dt), env.action_limit, env.state_bound
-    paper = env.integrator == "lagged_trapezoid"
-    n, m = env.system.state_dim, env.system.action_dim
+    return GymnasiumEnv(config.system, config.preset)
 
-    class LinearSystemEnv(gymnasium.Env):
-        """``x_dot = A x + B u`` with the preset's integrator, reward and episode."""
 
-        def __init__(self):
-            self.observation_space = gymnasium.spaces.Box(
-                -bound, bound, (n,), np.float32
-            )
-            self.action_space = gymnasium.spaces.Box(-limit, limit, (m,), np.float32)
-
-        def reset(self, *, seed=None, options=None):
-            super().reset(seed=seed)
-            self.x = self.np_random.uniform(low, high).astype(np.float32)
-            self.f_prev, self.t = np.zeros(n, np.float32), 0
-            return self.x.copy(), {}
-
-        def step(self, action):
-            u = np.clip(np.asarray(action, np.float32), -limit, limit)
-            x = self.x
-            if paper:
-                f = A @ x + B @ u
-                x_next = x + 0.5 * dt * (self.f_prev + f)
-                self.f_prev = f
-            else:
-                field = lambda x: A @ x + B @ u  # noqa: E731
-                k1 = field(x)
-                k2 = field(x + 0.5 * dt * k1)
-                k3 = field(x + 0.5 * dt * k2)
-                k4 = field(x + dt * k3)
-                x_next = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            self.x = np.clip(x_next, -bound, bound).astype(np.float32)
-            self.t += 1
-            end = self.t >= env.episode_length
-            reward = -float(self.x @ Q @ self.x)
-            # paper: the authors' envs had no TimeLimit, so the end is terminal.
-            return self.x.copy(), reward, end and paper, end and not paper, {}
-
-    gym_env = LinearSystemEnv()
-    x0, _ = gym_env.reset(seed=0)
-    state = reset(env, jnp.asarray(x0))
-    for u in np.random.default_rng(0).uniform(-1, 1, (20, m)).astype(np.float32):
-        x, reward, *_ = gym_env.step(u)
-        fault = no_fault(n)
-        state, ref_reward, _ = step(env, env.system.nominal_params, fault, state, u)
-        np.testing.assert_allclose(x, state.x, rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(reward, ref_reward, rtol=1e-4, atol=1e-6)
-    return gym_env
+def adapter_step_rate(config, steps: int = 4000) -> float:
+    """Env steps/s of the adapter alone (random actions, resets included, warm): the
+    part of SB3's time that is the environment, not SB3."""
+    env = make_gym_env(config)
+    actions = np.random.default_rng(0).uniform(-1, 1, (steps, *env.action_space.shape))
+    env.reset(seed=0)
+    env.step(actions[0])  # compile
+    start = time.perf_counter()
+    for action in actions:
+        _, _, terminated, truncated, _ = env.step(action.astype(np.float32))
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - start)
 
 
 def time_sb3(config, torch_threads: int) -> dict | str:
@@ -339,10 +305,13 @@ def time_sb3(config, torch_threads: int) -> dict | str:
     start = time.perf_counter()
     model.learn(total_timesteps=steps)
     run_s = time.perf_counter() - start
+    adapter = adapter_step_rate(config)
     return {
         "env_steps": steps,
         "run_s": round(run_s, 3),
         "env_steps_per_s": round(steps / run_s, 1),
+        "adapter_env_steps_per_s": round(adapter, 1),
+        "env_share_of_run": round(steps / adapter / run_s, 3),
         "stable_baselines3": stable_baselines3.__version__,
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),

@@ -71,8 +71,8 @@ class GymnasiumEnv(gymnasium.Env):
         bound, limit = self.sim.state_bound, self.sim.action_limit
         self.observation_space = gymnasium.spaces.Box(-bound, bound, (n,), np.float32)
         self.action_space = gymnasium.spaces.Box(-limit, limit, (m,), np.float32)
-        self._step = jax.jit(sim.step, static_argnums=0)
-        self._state: sim.EnvState | None = None
+        self._step = _packed_step(self.sim, self.params, self.fault)
+        self._state: np.ndarray | None = None  # (2 n,): x, then f_prev
         self._time = 0
 
     def reset(
@@ -91,9 +91,10 @@ class GymnasiumEnv(gymnasium.Env):
             low = np.asarray(self.sim.x0_low, np.float64)
             high = np.asarray(self.sim.x0_high, np.float64)
             x0 = self.np_random.uniform(low, high).astype(np.float32)
-        self._state = sim.reset(self.sim, x0)
+        start = sim.reset(self.sim, x0)
+        self._state = np.concatenate([np.asarray(start.x), np.asarray(start.f_prev)])
         self._time = 0
-        return np.asarray(self._state.x), {}
+        return self._state[: x0.shape[0]].copy(), {}
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
         """One ``dt``: ``(obs, reward, terminated, truncated, info)``.
@@ -109,14 +110,30 @@ class GymnasiumEnv(gymnasium.Env):
             -limit,
             limit,
         )
-        self._state, reward, failed = self._step(
-            self.sim, self.params, self.fault, self._state, jnp.asarray(u)
-        )
+        n = self.observation_space.shape[0]
+        out = np.asarray(self._step(self._state, u))
+        self._state, reward, failed = out[: 2 * n], float(out[-2]), bool(out[-1])
         self._time += 1
         time_up = self._time >= self.sim.episode_length
-        failed = bool(failed)
         if self.sim.preset.ppo_bootstrap_time_limit:
             terminated, truncated = failed, time_up and not failed
         else:
             terminated, truncated = failed or time_up, False
-        return np.asarray(self._state.x), float(reward), terminated, truncated, {}
+        return self._state[:n].copy(), reward, terminated, truncated, {}
+
+
+def _packed_step(env: sim.Env, params: Params, fault: Fault):
+    """``step(z: (2 n,), u: (m,)) -> (2 n + 2,)``: :func:`jaxtransfer.env.step` on
+    ``z = (x, f_prev)`` under ``fault``, jitted, its outputs packed as ``(x', f_prev',
+    reward, terminated)``. One array in and one out per call: a step costs one
+    dispatch and one transfer (several arrays and pytrees cost ~6x more per step)."""
+
+    @jax.jit
+    def step(z, u):
+        n = z.shape[0] // 2
+        state = sim.EnvState(x=z[:n], f_prev=z[n:])
+        next_state, reward, terminated = sim.step(env, params, fault, state, u)
+        tail = jnp.stack([reward, terminated.astype(reward.dtype)])
+        return jnp.concatenate([next_state.x, next_state.f_prev, tail])
+
+    return step
