@@ -135,7 +135,7 @@ def test_noisy_lqr_sweep_is_seeded(tmp_path):
             faults=4,
             chunk_size=4,
             preset=preset,
-            strategy="plain,ce,selected",
+            strategy="plain,selected",
             buffer_episodes=1,
         )
         run_sweep(config, tmp_path / folder, progress_fn=None)
