@@ -1,11 +1,13 @@
-"""Where a cold LQR sweep spends its time before the first result: context, tracing,
+"""Where a cold sweep spends its time before the first result: context, tracing,
 XLA compile, run.
 
 Issue 11's targets 2-3 (cold <= 15 s, warm <= 5 s) are bounded by what a process pays
 before it computes anything. Per system and ``--strategy`` (``none``: the plain
-sweep; ``all``: the default, with issue 12's strategies), a fresh process with the
-persistent compilation cache off builds one chunk of ``--faults`` diagonal faults
-the way ``run_sweep`` does and times apart:
+sweep; ``all``: the default, with issue 12's strategies) of the LQR sweep, and per
+system for ``--controllers mpc`` (no strategies; ``system/mpc``), a fresh process with
+the persistent compilation cache off builds one chunk of ``--faults`` faults
+(``diagonal``, ``actuators`` for the spacecraft) the way ``run_sweep`` does and times
+apart:
 
 - ``import_s``: importing jax and jaxtransfer;
 - ``context_s``: the controller's context (K_s, start states, the source model: eager
@@ -20,6 +22,8 @@ It also records the StableHLO and optimised HLO sizes and the compiled program's
 time from start to exit.
 
     python benchmarks/compile_profile.py --out results/benchmarks/compile_profile.json
+    python benchmarks/compile_profile.py --controllers mpc --systems spacecraft \
+        --faults 2 --out results/benchmarks/compile_profile_mpc_spacecraft.json
 """
 
 import argparse
@@ -36,7 +40,7 @@ from _common import figure, finish, load, provenance  # noqa: E402
 SYSTEMS = ("temperature", "spring_mass", "pendulum", "cartpole")
 
 
-def child(system: str, strategy: str, faults: int) -> dict:
+def child(system: str, controller_name: str, strategy: str, faults: int) -> dict:
     """The timings of one chunk program, in this (fresh) process."""
     start = time.perf_counter()
     import jax
@@ -51,14 +55,17 @@ def child(system: str, strategy: str, faults: int) -> dict:
 
     config = SweepConfig(
         system=system,
-        controller="lqr",
+        controller=controller_name,
+        family="actuators" if system == "spacecraft" else "diagonal",
         faults=faults,
         chunk_size=faults,
         strategy=strategy,
     )
     env = tasks.make(config.system, config.preset)
     start = time.perf_counter()
-    context = jax.block_until_ready(controller("lqr").context(env, config, None))
+    context = jax.block_until_ready(
+        controller(controller_name).context(env, config, None)
+    )
     out["context_s"] = time.perf_counter() - start
     batch = (sweep_faults(config), np.arange(faults, dtype=np.int32))
     start = time.perf_counter()
@@ -78,13 +85,16 @@ def child(system: str, strategy: str, faults: int) -> dict:
     return {k: round(v, 3) if isinstance(v, float) else v for k, v in out.items()}
 
 
-def profile(system: str, strategy: str, faults: int, timeout: float) -> dict:
+def profile(
+    system: str, controller_name: str, strategy: str, faults: int, timeout: float
+) -> dict:
     """:func:`child` in a fresh process, with its wall time, load and peak RSS."""
     command = [
         sys.executable,
         __file__,
         "--child",
         system,
+        controller_name,
         strategy,
         str(faults),
     ]
@@ -92,7 +102,7 @@ def profile(system: str, strategy: str, faults: int, timeout: float) -> dict:
     proc = subprocess.run(command, capture_output=True, text=True, timeout=timeout)
     wall = time.perf_counter() - start
     if proc.returncode != 0:
-        raise RuntimeError(f"{system}/{strategy}: {proc.stderr.strip()[-2000:]}")
+        raise RuntimeError(f"{system}/{controller_name}: {proc.stderr[-2000:]}")
     timings = json.loads(proc.stdout.strip().splitlines()[-1])
     return figure(wall, load_start, load(), **timings)
 
@@ -100,26 +110,37 @@ def profile(system: str, strategy: str, faults: int, timeout: float) -> dict:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--systems", nargs="+", default=list(SYSTEMS))
-    parser.add_argument("--strategies", nargs="+", default=["none", "all"])
+    parser.add_argument("--controllers", nargs="+", default=["lqr"])
+    parser.add_argument(
+        "--strategies", nargs="+", default=["none", "all"], help="of the LQR sweep"
+    )
     parser.add_argument("--faults", type=int, default=256, help="faults of the chunk")
     parser.add_argument("--timeout", type=float, default=1800.0, help="s per process")
     parser.add_argument("--out", type=Path)
-    parser.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        system, strategy, faults = args.child
-        print(json.dumps(child(system, strategy, int(faults))))
+        system, controller_name, strategy, faults = args.child
+        print(json.dumps(child(system, controller_name, strategy, int(faults))))
         return
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     result = provenance() | {"faults": args.faults, "profiles": {}}
-    for strategy in args.strategies:
+    cells = [
+        (controller_name, strategy)
+        for controller_name in args.controllers
+        for strategy in (args.strategies if controller_name == "lqr" else ["none"])
+    ]
+    for controller_name, strategy in cells:
         for system in args.systems:
             try:
-                row = profile(system, strategy, args.faults, args.timeout)
+                row = profile(
+                    system, controller_name, strategy, args.faults, args.timeout
+                )
             except (RuntimeError, subprocess.TimeoutExpired) as error:
                 row = {"error": str(error).strip().splitlines()[-1]}
-            result["profiles"][f"{system}/{strategy}"] = row
-            print(f"{system}/{strategy}: {row}", file=sys.stderr, flush=True)
+            name = strategy if controller_name == "lqr" else controller_name
+            result["profiles"][f"{system}/{name}"] = row
+            print(f"{system}/{name}: {row}", file=sys.stderr, flush=True)
     finish(result)
     text = json.dumps(result, indent=1) + "\n"
     if args.out:
