@@ -6,8 +6,8 @@ before it computes anything. Per system and ``--strategy`` (``none``: the plain
 sweep; ``all``: the default, with issue 12's strategies) of the LQR sweep, and per
 system for ``--controllers mpc`` (no strategies; ``system/mpc``), a fresh process with
 the persistent compilation cache off builds one chunk of ``--faults`` faults
-(``diagonal``, ``actuators`` for the spacecraft) the way ``run_sweep`` does and times
-apart:
+(``diagonal``; ``actuators`` for systems with actuator states, the spacecraft) the
+way ``run_sweep`` does and times apart:
 
 - ``import_s``: importing jax and jaxtransfer;
 - ``context_s``: the controller's context (K_s, start states, the source model: eager
@@ -53,10 +53,11 @@ def child(system: str, controller_name: str, strategy: str, faults: int) -> dict
 
     out = {"import_s": time.perf_counter() - start}
 
+    actuated = bool(tasks.make(system).system.actuator_states)
     config = SweepConfig(
         system=system,
         controller=controller_name,
-        family="actuators" if system == "spacecraft" else "diagonal",
+        family="actuators" if actuated else "diagonal",
         faults=faults,
         chunk_size=faults,
         strategy=strategy,
@@ -102,7 +103,7 @@ def profile(
     proc = subprocess.run(command, capture_output=True, text=True, timeout=timeout)
     wall = time.perf_counter() - start
     if proc.returncode != 0:
-        raise RuntimeError(f"{system}/{controller_name}: {proc.stderr[-2000:]}")
+        raise RuntimeError(proc.stderr[-2000:])
     timings = json.loads(proc.stdout.strip().splitlines()[-1])
     return figure(wall, load_start, load(), **timings)
 
@@ -110,7 +111,9 @@ def profile(
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--systems", nargs="+", default=list(SYSTEMS))
-    parser.add_argument("--controllers", nargs="+", default=["lqr"])
+    parser.add_argument(
+        "--controllers", nargs="+", choices=["lqr", "mpc"], default=["lqr"]
+    )
     parser.add_argument(
         "--strategies", nargs="+", default=["none", "all"], help="of the LQR sweep"
     )
