@@ -60,7 +60,7 @@ def child(system: str, controller_name: str, strategy: str, faults: int) -> dict
         family="actuators" if actuated else "diagonal",
         faults=faults,
         chunk_size=faults,
-        strategy=strategy,
+        **({"strategy": strategy} if controller_name == "lqr" else {}),
     )
     env = tasks.make(config.system, config.preset)
     start = time.perf_counter()
