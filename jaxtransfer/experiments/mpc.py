@@ -14,6 +14,7 @@ import functools
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 
 from jaxtransfer.control.mpc import cost_matrix, make_mpc_policy, mpc_config, mpc_model
 from jaxtransfer.env import Env
@@ -22,7 +23,7 @@ from jaxtransfer.experiments.base import CLASSICAL_POLICIES as POLICIES
 from jaxtransfer.experiments.base import Experiment
 from jaxtransfer.faults import Fault, no_fault
 from jaxtransfer.rollout import episode_return, noise_keys
-from jaxtransfer.transform import make_transformed_policy
+from jaxtransfer.transform import Transform, make_transformed_policy
 
 
 def planner_config(env: Env, config):
@@ -69,28 +70,28 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
         clip=settings.clip,
         keys=noise_keys(env, config.seed, "buffer", config.buffer_episodes, index),
     )
+    # One transformed MPC for all five (the identity transform where there is none),
+    # stacked over its params and vmapped: one planner in the compiled program, not
+    # five (the spacecraft's n = 10 planner compiles for about 30 s a copy).
+    m, n = env.system.action_dim, env.system.state_dim
+    none = Transform(S=jnp.zeros((m, n)), M=jnp.eye(m))
+    models = [nominal, nominal, nominal, mpc_model(env, fault, C=C)]
+    models.append(mpc_model(env, adaptation.fault_hat, C=C))
+    transforms = [none, adaptation.known, adaptation.identified, none, none]
+    params = jax.tree.map(lambda *a: jnp.stack(a), *models), jax.tree.map(
+        lambda *a: jnp.stack(a), *transforms
+    )
     keys = noise_keys(env, config.seed, "evaluation", x0s.shape[0], index)
-
-    def episodes(policy, policy_params):
-        run = lambda x0, key: episode_return(  # noqa: E731
-            env, policy, policy_params, fault, x0, clip=settings.clip, key=key
-        )
-        returns, hit = jax.vmap(run)(x0s, keys)
-        return returns, hit.any()
-
-    runs = {
-        "source": episodes(policy, nominal),
-        "transfer_known": episodes(transformed, (nominal, adaptation.known)),
-        "transfer_identified": episodes(transformed, (nominal, adaptation.identified)),
-        "oracle": episodes(policy, mpc_model(env, fault, C=C)),
-        "certainty_equivalent": episodes(
-            policy, mpc_model(env, adaptation.fault_hat, C=C)
-        ),
-    }
-    out = {f"returns_{name}": runs[name][0] for name in POLICIES}
-    out |= {f"diverged_{name}": runs[name][1] for name in POLICIES}
+    run = lambda p, x0, key: episode_return(  # noqa: E731
+        env, transformed, p, fault, x0, clip=settings.clip, key=key
+    )
+    episodes = jax.vmap(run, (None, 0, 0))
+    returns, hit_bound = jax.vmap(episodes, (0, None, None))(params, x0s, keys)
+    hit_bound = hit_bound.any(-1)
+    out = {f"returns_{name}": returns[i] for i, name in enumerate(POLICIES)}
+    out |= {f"diverged_{name}": hit_bound[i] for i, name in enumerate(POLICIES)}
     out |= {
-        "oracle_valid": ~runs["oracle"][1],
+        "oracle_valid": ~hit_bound[3],
         "certainty_equivalent_valid": adaptation.fault_hat_finite,
     }
     return out | adaptation.diagnostics(source) | adaptation.matrices()
