@@ -5,8 +5,10 @@ Per fault, all executed on ``P_t`` with the preset's
 ``transfer_known`` / ``transfer_identified`` (plan on the source model, apply ``u = S
 x + M u_mpc`` with the transform of the true / estimated fault), ``oracle`` (plan on
 the true target model) and ``certainty_equivalent`` (plan on the nominal model under
-the estimated fault). Every policy is the one MPC policy (or its transformed wrap)
-with a different :class:`~jaxtransfer.control.mpc.MPCModel`.
+the estimated fault). All five are the one transformed MPC policy with params
+``(MPCModel, Transform)`` (``S = 0, M = I`` for the untransformed ones), so they run
+as one rollout ``vmap``-ped over their params and the compiled program holds one
+planner, not five.
 """
 
 import dataclasses
@@ -70,16 +72,16 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
         clip=settings.clip,
         keys=noise_keys(env, config.seed, "buffer", config.buffer_episodes, index),
     )
-    # One transformed MPC for all five (the identity transform where there is none),
-    # stacked over its params and vmapped: one planner in the compiled program, not
-    # five (the spacecraft's n = 10 planner compiles for about 30 s a copy).
-    m, n = env.system.action_dim, env.system.state_dim
-    none = Transform(S=jnp.zeros((m, n)), M=jnp.eye(m))
+    known = adaptation.known
+    none = Transform(
+        S=jnp.zeros_like(known.S), M=jnp.eye(*known.M.shape, dtype=known.M.dtype)
+    )
     models = [nominal, nominal, nominal, mpc_model(env, fault, C=C)]
     models.append(mpc_model(env, adaptation.fault_hat, C=C))
-    transforms = [none, adaptation.known, adaptation.identified, none, none]
-    params = jax.tree.map(lambda *a: jnp.stack(a), *models), jax.tree.map(
-        lambda *a: jnp.stack(a), *transforms
+    transforms = [none, known, adaptation.identified, none, none]
+    params = (
+        jax.tree.map(lambda *a: jnp.stack(a), *models),
+        jax.tree.map(lambda *a: jnp.stack(a), *transforms),
     )
     keys = noise_keys(env, config.seed, "evaluation", x0s.shape[0], index)
     run = lambda p, x0, key: episode_return(  # noqa: E731
