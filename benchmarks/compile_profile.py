@@ -18,8 +18,8 @@ way ``run_sweep`` does and times apart:
 - ``first_run_s`` and ``warm_s``: the chunk's first and second call.
 
 It also records the StableHLO and optimised HLO sizes and the compiled program's
-``while`` loops (one per scanned rollout or iteration); ``s`` is the child's wall
-time from start to exit.
+``while`` loops (one per scanned rollout or iteration) and the child's peak RSS
+(``peak_rss_mb``); ``s`` is the child's wall time from start to exit.
 
     python benchmarks/compile_profile.py --out results/benchmarks/compile_profile.json
     python benchmarks/compile_profile.py --controllers mpc --systems spacecraft \
@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import figure, finish, load, provenance  # noqa: E402
+from _common import figure, finish, load, provenance, self_peak_rss_mb  # noqa: E402
 
 SYSTEMS = ("temperature", "spring_mass", "pendulum", "cartpole")
 
@@ -83,6 +83,7 @@ def child(system: str, controller_name: str, strategy: str, faults: int) -> dict
         start = time.perf_counter()
         jax.block_until_ready(compiled(context, *batch))
         out[name] = time.perf_counter() - start
+    out["peak_rss_mb"] = self_peak_rss_mb()
     return {k: round(v, 3) if isinstance(v, float) else v for k, v in out.items()}
 
 

@@ -550,17 +550,19 @@ def compile_section(result: dict) -> list[str]:
         "compile.",
         "",
         "| system/strategy | process s | import s | context s | lower s | XLA compile s "
-        "| first run s | warm s | StableHLO MB | HLO MB | while loops | load |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| first run s | warm s | StableHLO MB | HLO MB | while loops | peak RSS MB "
+        "| load |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, row in result["profiles"].items():
         if "error" in row:
-            lines.append(f"| {key} | failed: {row['error']} |" + " |" * 10)
+            lines.append(f"| {key} | failed: {row['error']} |" + " |" * 11)
             continue
         cells = [row[k] for k in ("s", "import_s", "context_s", "lower_s", "compile_s")]
         cells += [row[k] for k in ("first_run_s", "warm_s")]
         cells += [f"{row['stablehlo_mb']:.2f}", f"{row['hlo_mb']:.2f}"]
-        cells += [row["while_loops"], figure_mark(row)]
+        cells += [row["while_loops"], row.get("peak_rss_mb", "not recorded")]
+        cells += [figure_mark(row)]
         lines.append(f"| {key} | " + " | ".join(map(str, cells)) + " |")
     for strategy in dict.fromkeys(k.split("/")[1] for k in result["profiles"]):
         rows = [
