@@ -88,10 +88,19 @@ def test_interrupted_sweep_resumes_to_the_same_arrays(tmp_path):
     (chunks / "chunk_00001abc.tmp.npz").write_bytes(b"half-written by a killed run")
 
     computed = []
-    run_sweep(
+    summary = run_sweep(
         _config(), resumed, progress_fn=lambda label, done, *_: computed.append(done)
     )
     assert computed == [1, 2, 3]
+    # The compute time counts the chunk the interrupted run made too; a chunk from
+    # before compute times were recorded loads and counts as untimed.
+    assert summary["chunk_compute_s"]["chunks_timed"] == 3
+    assert summary["chunk_compute_s"]["total"] > 0
+    with np.load(chunks / "chunk_00000.npz") as data:
+        old = {k: data[k] for k in data.files if k != "__seconds__"}
+    np.savez(chunks / "chunk_00000.npz", **old)
+    summary = run_sweep(_config(), resumed, progress_fn=None)
+    assert summary["chunk_compute_s"]["chunks_timed"] == 2
     ours, ref = _arrays(resumed), _arrays(reference)
     assert set(ours) == set(ref)
     for key in ref:

@@ -146,19 +146,32 @@ def record_out(out: Path, files: list[str]) -> None:
     )
 
 
+CHUNK_EXTRAS = ("__meta__", "__seconds__")
+"""The entries of a chunk file besides its per-fault arrays."""
+
+
 class ChunkError(ValueError):
     """A chunk file on disk is unreadable or belongs to a different sweep."""
 
 
-def _save_chunk(path: Path, arrays: dict, meta: dict) -> None:
-    _io.save_npz_atomic(path, __meta__=np.asarray(json.dumps(meta)), **arrays)
+def _save_chunk(path: Path, arrays: dict, meta: dict, seconds: float) -> None:
+    """``arrays`` with their ``meta`` and the ``seconds`` the chunk took to compute."""
+    _io.save_npz_atomic(
+        path,
+        __meta__=np.asarray(json.dumps(meta)),
+        __seconds__=np.asarray(seconds),
+        **arrays,
+    )
 
 
-def _load_chunk(path: Path, meta: dict) -> dict:
+def _load_chunk(path: Path, meta: dict) -> tuple[dict, float | None]:
+    """A chunk's arrays and compute seconds (``None`` in chunks from before they were
+    recorded)."""
     try:
         with open(path, "rb") as file, np.load(file) as data:
             stored = json.loads(str(data["__meta__"]))
-            arrays = {k: data[k] for k in data.files if k != "__meta__"}
+            seconds = float(data["__seconds__"]) if "__seconds__" in data else None
+            arrays = {k: data[k] for k in data.files if k not in CHUNK_EXTRAS}
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as error:
         raise ChunkError(
             f"chunk file {path} is corrupt ({type(error).__name__}: {error}); delete it "
@@ -169,7 +182,7 @@ def _load_chunk(path: Path, meta: dict) -> dict:
             f"chunk file {path} belongs to a different sweep ({stored} != {meta}); use "
             "another --out or delete the folder"
         )
-    return arrays
+    return arrays, seconds
 
 
 def _sharded(tree, devices: int):
@@ -198,6 +211,13 @@ def print_progress(
         print(line, file=sys.stderr, flush=True)
 
 
+def _compute_seconds(seconds) -> dict:
+    """``{total, chunks_timed}``: the summed compute seconds of the chunks that
+    recorded theirs, whichever process and run computed them."""
+    timed = [s for s in seconds if s is not None]
+    return {"total": round(sum(timed), 2), "chunks_timed": len(timed)}
+
+
 def run_sweep(
     config: SweepConfig,
     out: Path,
@@ -212,7 +232,9 @@ def run_sweep(
 
     Files under ``out/<system>/<controller>/``: ``chunks/chunk_#####.npz`` (one per
     chunk, written atomically), then ``arrays.npz`` (all faults), ``faults.csv`` (a
-    row per fault, :mod:`~jaxtransfer.experiments.faults_csv`) and ``summary.json``.
+    row per fault, :mod:`~jaxtransfer.experiments.faults_csv`) and ``summary.json``
+    (its ``wall_time_s`` is this process's; ``chunk_compute_s`` sums the compute time
+    each chunk file records, whichever run made it).
     ``progress_fn(label, chunks_done, chunks, faults_done, faults, elapsed_s)`` is
     called after each chunk (``None``: silent).
 
@@ -240,7 +262,7 @@ def run_sweep(
     size = config.chunk_size
     n_chunks = -(-total // size)
     t0 = time.perf_counter()
-    chunks, others = {}, {}
+    chunks, seconds, others = {}, {}, {}
     for i in range(n_chunks):
         path = folder / "chunks" / f"chunk_{i:05d}.npz"
         chunk = jax.tree.map(lambda a: a[i * size : (i + 1) * size], faults)
@@ -254,7 +276,7 @@ def run_sweep(
             ).hexdigest()[:16],
         }
         if path.exists():
-            chunks[i] = _load_chunk(path, meta)
+            chunks[i], seconds[i] = _load_chunk(path, meta)
         elif i % process_count != process_index:
             others[i] = (path, meta)
             continue
@@ -268,12 +290,14 @@ def run_sweep(
             inputs = _sharded((padded, indices.astype(np.int32)), config.devices)
             label = f"{config.system}/{config.controller} chunk {i + 1}/{n_chunks}"
             progress.start_chunk(None if progress_fn is None else label)
+            start = time.perf_counter()
             try:
                 result = jax.block_until_ready(evaluate_chunk(context, *inputs))
             finally:
                 progress.start_chunk(None)
+            seconds[i] = time.perf_counter() - start
             arrays = {k: np.asarray(v)[:count] for k, v in result.items()}
-            _save_chunk(path, arrays, meta)
+            _save_chunk(path, arrays, meta, seconds[i])
             chunks[i] = arrays
         if progress_fn is not None:
             progress_fn(
@@ -290,7 +314,7 @@ def run_sweep(
     while others:  # chunks of other processes: wait until they are on disk
         for i, (path, meta) in list(others.items()):
             if path.exists():
-                chunks[i] = _load_chunk(path, meta)
+                chunks[i], seconds[i] = _load_chunk(path, meta)
                 del others[i]
         if others and time.perf_counter() > deadline:
             missing = ", ".join(path.name for path, _ in others.values())
@@ -312,6 +336,7 @@ def run_sweep(
     summary = summarise(arrays, experiment.summary) | {
         "config": dataclasses.asdict(config),
         "wall_time_s": round(time.perf_counter() - t0, 2),
+        "chunk_compute_s": _compute_seconds(seconds.values()),
     }
     _io.write_atomic(folder / "summary.json", json.dumps(summary, indent=1) + "\n")
     return summary
