@@ -67,7 +67,9 @@ def test_compile_profile_renders_one_row_per_profile(summarize, tmp_path):
     row |= {"context_s": 5.0, "lower_s": 2.0, "compile_s": 4.0, "first_run_s": 0.1}
     row |= {"warm_s": 0.05, "stablehlo_mb": 0.13, "hlo_mb": 0.41, "while_loops": 4}
     result = {"command": "python benchmarks/compile_profile.py", "faults": 8}
-    result |= {"profiles": {"temperature/none": row, "cartpole/all": row}}
+    # Profiles from before peak RSS was recorded render without it.
+    result |= {"profiles": {"temperature/none": row | {"peak_rss_mb": 512.5}}}
+    result["profiles"]["cartpole/all"] = row
     (tmp_path / "compile_profile.json").write_text(json.dumps(result))
     lines = summarize.render(tmp_path).splitlines()
     rows = [
@@ -77,4 +79,5 @@ def test_compile_profile_renders_one_row_per_profile(summarize, tmp_path):
     ]
     assert len(rows) == 2
     assert rows[0].startswith("| temperature/none | 20.0 | 4.0 | 5.0 | 2.0 | 4.0 |")
-    assert rows[0].endswith("| 0.13 | 0.41 | 4 | load 0.5-2.0, **loaded** |")
+    assert rows[0].endswith("| 0.13 | 0.41 | 4 | 512.5 | load 0.5-2.0, **loaded** |")
+    assert rows[1].endswith("| 4 | not recorded | load 0.5-2.0, **loaded** |")
