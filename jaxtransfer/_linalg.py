@@ -133,6 +133,44 @@ def solve_small(A: jax.Array, B: jax.Array) -> jax.Array:
     return matmul(inverse_and_logdet(A)[0], B)
 
 
+def cholesky_factor(rows: list[list[jax.Array]]) -> list[list[jax.Array]]:
+    """The lower Cholesky factor ``L`` (``M = L L^T``) of a symmetric positive definite
+    ``M`` given as rows of entries (:func:`entries`, any layout of the batch): row
+    ``i`` of the result holds ``L[i][:i + 1]``. A matrix that is not positive definite
+    gives non-finite entries."""
+    N = len(rows)
+    L = []
+    for i in range(N):
+        row = []
+        for j in range(i + 1):
+            s = rows[i][j]
+            above = row if j == i else L[j]
+            for k in range(j):
+                s = s - row[k] * above[k]
+            row.append(jnp.sqrt(s) if i == j else s / L[j][j])
+        L.append(row)
+    return L
+
+
+def cholesky_solve(L: list[list[jax.Array]], b: list[jax.Array]) -> list[jax.Array]:
+    """``M^-1 b`` for ``b`` a list of ``N`` entries, from ``M``'s :func:`cholesky_factor`:
+    forward then back substitution."""
+    N = len(b)
+    y = []
+    for i in range(N):
+        s = b[i]
+        for k in range(i):
+            s = s - L[i][k] * y[k]
+        y.append(s / L[i][i])
+    x = [None] * N
+    for i in reversed(range(N)):
+        s = y[i]
+        for k in range(i + 1, N):
+            s = s - L[k][i] * x[k]
+        x[i] = s / L[i][i]
+    return x
+
+
 def lstsq(A: jax.Array, B: jax.Array) -> jax.Array:
     """The least-squares ``X`` minimising ``||A X - B||`` for ``A: (..., p, q)`` of full
     column rank (``p >= q``), ``B: (..., p, r)``: Householder QR of ``[A | B]``, one

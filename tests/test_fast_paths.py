@@ -123,6 +123,14 @@ def test_small_linear_algebra_matches_numpy():
             inverse, logdet = _linalg.inverse_and_logdet(jnp.asarray(M))
             np.testing.assert_allclose(inverse, np.linalg.inv(M), rtol=1e-8, atol=1e-9)
             np.testing.assert_allclose(logdet, np.linalg.slogdet(M)[1], atol=1e-10)
+        for N in (1, 2, 4, 6):  # Cholesky on entries, batch axis last
+            G = RNG.standard_normal((N, N + 2, 40))
+            M = np.einsum("ikb,jkb->ijb", G, G)
+            b = RNG.standard_normal((N, 40))
+            rows = [[jnp.asarray(M[i, j]) for j in range(N)] for i in range(N)]
+            x = _linalg.cholesky_solve(_linalg.cholesky_factor(rows), list(b))
+            ref = np.linalg.solve(np.moveaxis(M, -1, 0), b.T[..., None])[..., 0].T
+            np.testing.assert_allclose(np.stack(x), ref, rtol=1e-8, atol=1e-10)
         for p, q in ((4, 2), (8, 4)):
             A, B = RNG.standard_normal((30, p, q)), RNG.standard_normal((30, p, 3))
             ref = np.stack([np.linalg.lstsq(a, b, rcond=None)[0] for a, b in zip(A, B)])

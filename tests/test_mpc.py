@@ -9,7 +9,6 @@ import pytest
 import scipy.optimize
 
 from jaxtransfer import Fault, linearize, make, no_fault
-from jaxtransfer._linalg import matvec
 from jaxtransfer.control import (
     ILQRConfig,
     MPCConfig,
@@ -48,7 +47,17 @@ def solve_linear(A, B, Q, R, x0, horizon, config):
     n, m = B.shape
     C = jnp.zeros((n + m, n + m), A.dtype).at[:n, :n].set(Q).at[n:, n:].set(R)
     u0 = jnp.zeros((horizon, m), A.dtype)
-    return ilqr(lambda z, u: matvec(A, z) + matvec(B, u), C, x0, u0, config)
+    return ilqr(linear_model, (A, B), C, x0, u0, config)
+
+
+def linear_model(params, zs, us):
+    """``x' = A x + B u`` by components, as :func:`ilqr` takes a model."""
+    A, B = params
+    return tuple(
+        sum(A[i, j] * z for j, z in enumerate(zs))
+        + sum(B[i, k] * u for k, u in enumerate(us))
+        for i in range(len(zs))
+    )
 
 
 def finite_horizon_lqr(A, B, Q, R, x0, T):
@@ -121,8 +130,30 @@ def test_active_bounds_match_lbfgsb(seed, m):
     assert float(cost) <= expected_cost + 1e-9
 
 
+def test_ilqr_under_vmap_equals_a_loop():
+    """The custom_vmap rule lays the batch last: two levels (initial states, and
+    models of which one leaf is batched) against one problem at a time, two controls
+    with active bounds (a convex problem, so a unique plan)."""
+    problems = [random_problem(20 + i, n=3, m=2) for i in range(3)]
+    A = np.stack([p[0] for p in problems])
+    _, B, Q, R, _ = problems[0]
+    x0s = np.stack([p[4] for p in problems[:2]])
+    config = ILQRConfig(iterations=20, action_limit=0.3)
+    with jax.enable_x64(True):
+        solve = lambda A, x0: solve_linear(A, B, Q, R, x0, 5, config)  # noqa: E731
+        batched = jax.vmap(jax.vmap(solve, (None, 0)), (0, None))(A, x0s)
+        for i in range(len(A)):
+            for j in range(len(x0s)):
+                one = solve(A[i], x0s[j])
+                for a, b in zip(batched, one, strict=True):
+                    np.testing.assert_allclose(a[i, j], b, rtol=1e-10, atol=1e-12)
+    u = np.asarray(batched[0])
+    assert np.any(np.isclose(np.abs(u), 0.3)), "the bounds should be active"
+
+
 def test_box_qp_matches_lbfgsb_with_three_controls():
     rng = np.random.default_rng(5)
+    problems, solutions = [], []
     for _ in range(5):
         L = rng.normal(size=(3, 3))
         H, q = L @ L.T + 0.1 * np.eye(3), 3 * rng.normal(size=3)
@@ -140,6 +171,13 @@ def test_box_qp_matches_lbfgsb_with_three_controls():
         np.testing.assert_allclose(np.asarray(x), expected, atol=1e-6)
         at_bound = np.isclose(expected, lower) | np.isclose(expected, upper)
         assert np.all(np.asarray(free) | at_bound)
+        problems.append((H, q, lower, upper))
+        solutions.append(expected)
+    # All five at once, batch axis last.
+    stacked = [np.stack(a, -1) for a in zip(*problems, strict=True)]
+    with jax.enable_x64(True):
+        x, _ = jax.jit(box_qp)(*map(jnp.asarray, stacked))
+    np.testing.assert_allclose(np.asarray(x), np.stack(solutions, -1), atol=1e-6)
 
 
 def transformed_mpc_episode(env, transform, fault, x0):

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtransfer._linalg import matmul, matvec
+from jaxtransfer._linalg import cholesky_factor, cholesky_solve
 
 CONVERGENCE_EPS = 1e-7
 """Stop once ``||u_new(alpha=1) - u||`` is below this (mpc.pytorch ``eps``)."""
@@ -74,20 +74,74 @@ class ILQRConfig:
 
 
 # ---------------------------------------------------------------------------------
+# Batch-last arrays: matrices ``(p, q, ...)``, vectors ``(p, ...)``, with the batch
+# axes ``...`` last (none for one problem).
+
+
+def _mv(M: jax.Array, v: jax.Array) -> jax.Array:
+    """``M @ v`` for ``M: (p, q, ...)``, ``v: (q, ...)`` -> ``(p, ...)``."""
+    return functools.reduce(jnp.add, [M[:, j] * v[j][None] for j in range(M.shape[1])])
+
+
+def _mm(A: jax.Array, B: jax.Array) -> jax.Array:
+    """``A @ B`` for ``A: (p, q, ...)``, ``B: (q, r, ...)`` -> ``(p, r, ...)``."""
+    terms = [A[:, k][:, None] * B[k][None] for k in range(A.shape[1])]
+    return functools.reduce(jnp.add, terms)
+
+
+def _t(M: jax.Array) -> jax.Array:
+    return jnp.swapaxes(M, 0, 1)
+
+
+def _where(condition: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+    """``jnp.where`` of a batch-shaped ``condition: (...)`` over ``a, b: (p, ..., ...)``."""
+    return jnp.where(
+        condition.reshape((1,) * (a.ndim - condition.ndim) + condition.shape), a, b
+    )
+
+
+def _first_accepted(accepted: jax.Array, trials):
+    """The trial of the first ``True`` in ``accepted: (S, ...)``, the last if none;
+    ``trials``: a pytree of ``(S, ...)`` leaves (with their own axes between)."""
+
+    def pick(a):
+        chosen = a[-1]
+        for s in reversed(range(a.shape[0] - 1)):
+            chosen = _where(accepted[s], a[s], chosen)
+        return chosen
+
+    return jax.tree.map(pick, trials)
+
+
+# ---------------------------------------------------------------------------------
 # The box-constrained QP of the backward pass.
 
 
 def _solve_free(H: jax.Array, b: jax.Array, free: jax.Array) -> jax.Array:
-    """``y`` with ``H_ff y_f = b_f`` and ``y_c = 0``; ``H: (m, m)``, ``b: (m,)`` or
-    ``(m, k)``, ``free: (m,)`` bool."""
-    free_b = free if b.ndim == 1 else free[:, None]
-    b = jnp.where(free_b, b, 0.0)
-    if H.shape[-1] == 1:
-        return b / H[0, 0]
-    H_free = jnp.where(free[:, None] & free[None, :], H, 0.0) + jnp.diag(
-        (~free).astype(H.dtype)
-    )
-    return jnp.linalg.solve(H_free, b)
+    """``y`` with ``H_ff y_f = b_f`` and ``y_c = 0``; ``H: (m, m, ...)`` symmetric
+    positive definite, ``b: (m, ...)`` or ``(m, k, ...)``, ``free: (m, ...)`` bool.
+    Unrolled Cholesky on the entries (the clamped rows and columns replaced by the
+    identity's)."""
+    m, column = H.shape[0], b.ndim == H.ndim
+    rhs = jnp.where(free[:, None] if column else free, b, 0.0)
+    if m == 1:
+        return rhs / (H[0, 0][None, None] if column else H[0, 0][None])
+    pair = lambda i, j: free[i] & free[j]  # noqa: E731
+    rows = [
+        [
+            jnp.where(pair(i, j), H[i, j], jnp.asarray(float(i == j), H.dtype))
+            for j in range(m)
+        ]
+        for i in range(m)
+    ]
+    L = cholesky_factor(rows)
+    if not column:
+        return jnp.stack(cholesky_solve(L, [rhs[i] for i in range(m)]))
+    columns = [
+        jnp.stack(cholesky_solve(L, [rhs[i, c] for i in range(m)]))
+        for c in range(b.shape[1])
+    ]
+    return jnp.stack(columns, 1)
 
 
 def _clamped(x, g, lower, upper):
@@ -105,106 +159,146 @@ def box_qp(
     variables, each projected onto the box with an Armijo backtracking search.
 
     Args:
-        H: ``(m, m)`` symmetric positive definite.
-        q: ``(m,)``. lower, upper: ``(m,)``.
+        H: ``(m, m, ...)`` symmetric positive definite.
+        q: ``(m, ...)``. lower, upper: ``(m, ...)``. The batch axes ``...`` are
+            last and broadcast (none for one QP).
 
     Returns:
-        ``x: (m,)`` and ``free: (m,)`` bool, the variables not held at a bound by the
-        gradient (the others get zero feedback in iLQR).
+        ``x: (m, ...)`` and ``free: (m, ...)`` bool, the variables not held at a
+        bound by the gradient (the others get zero feedback in iLQR).
     """
-    if H.shape[-1] == 1:
-        x = jnp.clip(-q / H[0, 0], lower, upper)
+    if H.shape[0] == 1:
+        x = jnp.clip(-q / H[0], lower, upper)
     else:
-        steps = jnp.asarray(0.1 ** np.arange(QP_BACKTRACKS), H.dtype)[:, None]
+        steps = jnp.asarray(0.1 ** np.arange(QP_BACKTRACKS), H.dtype)
+        steps = steps.reshape((-1,) + (1,) * q.ndim)
 
         def objective(x):
-            return 0.5 * jnp.sum(x * matvec(H, x)) + jnp.sum(q * x)
+            return functools.reduce(
+                jnp.add,
+                [x[i] * (0.5 * Hx_i + q[i]) for i, Hx_i in enumerate(_mv(H, x))],
+            )
 
         def newton(x, _):
-            g = matvec(H, x) + q
+            g = _mv(H, x) + q
             dx = -_solve_free(H, g, ~_clamped(x, g, lower, upper))
             trials = jnp.clip(x[None] + steps * dx[None], lower[None], upper[None])
-            decrease = objective(x) - jax.vmap(objective)(trials)
-            predicted = jnp.sum(g[None] * (x[None] - trials), -1)
-            accepted = decrease >= QP_ARMIJO * predicted
-            index = jnp.where(accepted.any(), jnp.argmax(accepted), QP_BACKTRACKS - 1)
-            return trials[index], None
+            decrease = objective(x)[None] - jax.vmap(objective)(trials)
+            predicted = functools.reduce(
+                jnp.add,
+                [g[i][None] * (x[i][None] - trials[:, i]) for i in range(len(g))],
+            )
+            return _first_accepted(decrease >= QP_ARMIJO * predicted, trials), None
 
-        x0 = jnp.clip(-jnp.linalg.solve(H, q), lower, upper)
+        x0 = jnp.clip(-_solve_free(H, q, jnp.ones(q.shape, bool)), lower, upper)
         x, _ = jax.lax.scan(newton, x0, length=QP_ITERATIONS)
-    g = matvec(H, x) + q
+    g = _mv(H, x) + q
     return x, ~_clamped(x, g, lower, upper)
 
 
 # ---------------------------------------------------------------------------------
-# iLQR.
+# iLQR on batch-last arrays.
 
 
 def _trajectory_cost(C, z, u):
-    """``sum_t 0.5 tau_t^T C tau_t`` for ``z: (T, nz)``, ``u: (T, m)``.
+    """``sum_t 0.5 tau_t^T C tau_t`` for ``z: (T, nz, ...)``, ``u: (T, m, ...)``:
+    ``(...)``.
 
     Summed by unrolled adds, not a reduce, which XLA:CPU keeps out of the loop fusion
     (see :mod:`jaxtransfer._linalg`).
     """
-    tau = jnp.concatenate([z, u], -1)
-    terms = tau * matvec(jnp.broadcast_to(C, tau.shape[:1] + C.shape), tau)
+    tau = jnp.concatenate([z, u], 1)
+    terms = tau * jax.vmap(_mv, (None, 0))(C, tau)
     per_stage = functools.reduce(jnp.add, [terms[:, i] for i in range(tau.shape[1])])
     return 0.5 * functools.reduce(jnp.add, [per_stage[t] for t in range(tau.shape[0])])
 
 
-def _model_rollout(model, z0, u):
-    """States ``(T, nz)`` from ``z0`` under ``u: (T, m)``; ``u[-1]`` moves nothing."""
+def _components(a: jax.Array) -> tuple:
+    """``a: (p, ...)`` as ``p`` arrays ``(...)``."""
+    return tuple(a[i] for i in range(a.shape[0]))
 
-    def body(z, u_t):
-        return model(z, u_t), z
 
-    z_last, head = jax.lax.scan(body, z0, u[:-1])
-    return jnp.concatenate([head, z_last[None]], 0)
+def _model_rollout(model, params, z0, u):
+    """States ``(T, nz, ...)`` from ``z0`` under ``u: (T, m, ...)``; ``u[-1]`` moves
+    nothing. The scan carries the state's components, which keeps XLA from fusing
+    each component's step, trigonometry included, into one loop per output entry."""
+
+    def body(zs, u_t):
+        return model(params, zs, _components(u_t)), zs
+
+    z_last, head = jax.lax.scan(body, _components(z0), u[:-1])
+    return jnp.concatenate([jnp.stack(head, 1), jnp.stack(z_last)[None]], 0)
+
+
+def _jacobian(model, params, z, u):
+    """``[dz'/dz, dz'/du]: (nz, nz + m, ...)`` at ``z: (nz, ...)``, ``u: (m, ...)``, by
+    one forward-mode derivative per input direction."""
+    nz, m = z.shape[0], u.shape[0]
+    basis = jnp.eye(nz + m, dtype=z.dtype).reshape(
+        (nz + m, nz + m) + (1,) * (z.ndim - 1)
+    )
+
+    def column(e):
+        tangents = (
+            jnp.broadcast_to(e[:nz], z.shape),
+            jnp.broadcast_to(e[nz:], u.shape),
+        )
+        step = lambda z, u: jnp.stack(model(params, _components(z), _components(u)))  # noqa: E731
+        return jax.jvp(step, (z, u), tangents)[1]
+
+    return _t(jax.vmap(column)(basis))
 
 
 def _backward(C, F, z, u, limit):
-    """Feedback ``K: (T, m, nz)`` and steps ``k: (T, m)`` of one Riccati pass.
+    """Feedback ``K: (T, m, nz, ...)`` and steps ``k: (T, m, ...)`` of one Riccati pass.
 
-    ``F: (T, nz, nz + m)`` are the model Jacobians ``[dz'/dz, dz'/du]``, zero at the
-    last stage. The cost is expanded about the plan (``q_t = C tau_t``), so ``k`` is
-    the change of ``u``, boxed to ``[-limit - u, limit - u]``.
+    ``F: (T, nz, nz + m, ...)`` are the model Jacobians ``[dz'/dz, dz'/du]``, zero at
+    the last stage. The cost is expanded about the plan (``q_t = C tau_t``), so ``k``
+    is the change of ``u``, boxed to ``[-limit - u, limit - u]``.
     """
-    nz = z.shape[-1]
-    tau = jnp.concatenate([z, u], -1)
+    nz = z.shape[1]
+    tau = jnp.concatenate([z, u], 1)
 
     def stage(carry, inputs):
         V, v = carry
         F_t, tau_t, u_t = inputs
-        F_T = F_t.T
-        Q = C + matmul(matmul(F_T, V), F_t)
-        q = matvec(C, tau_t) + matvec(F_T, v)
+        F_T = _t(F_t)
+        Q = C + _mm(_mm(F_T, V), F_t)
+        q = _mv(C, tau_t) + _mv(F_T, v)
         Q_xx, Q_xu, Q_ux, Q_uu = Q[:nz, :nz], Q[:nz, nz:], Q[nz:, :nz], Q[nz:, nz:]
         q_x, q_u = q[:nz], q[nz:]
         k, free = box_qp(Q_uu, q_u, -limit - u_t, limit - u_t)
         K = -_solve_free(Q_uu, Q_ux, free)
-        K_T = K.T
-        V = Q_xx + matmul(Q_xu, K) + matmul(K_T, Q_ux) + matmul(matmul(K_T, Q_uu), K)
-        v = q_x + matvec(Q_xu, k) + matvec(K_T, q_u) + matvec(matmul(K_T, Q_uu), k)
+        K_T = _t(K)
+        V = Q_xx + _mm(Q_xu, K) + _mm(K_T, Q_ux) + _mm(_mm(K_T, Q_uu), K)
+        v = q_x + _mv(Q_xu, k) + _mv(K_T, q_u) + _mv(_mm(K_T, Q_uu), k)
         return (V, v), (K, k)
 
-    init = (jnp.zeros((nz, nz), z.dtype), jnp.zeros((nz,), z.dtype))
+    batch = z.shape[2:]
+    init = (jnp.zeros((nz, nz) + batch, z.dtype), jnp.zeros((nz,) + batch, z.dtype))
     _, (K, k) = jax.lax.scan(stage, init, (F, tau, u), reverse=True)
     return K, k
 
 
-def _forward(model, C, z0, z, u, K, k, alpha, limit):
-    """Roll out ``u_t' = clip(u_t + alpha k_t + K_t (z_t' - z_t))`` from ``z0``."""
+def _forward(model, params, C, z0, z, u, K, k, alpha, limit):
+    """Roll out ``u_t' = clip(u_t + alpha k_t + K_t (z_t' - z_t))`` from ``z0``, the
+    state carried by components (as in :func:`_model_rollout`)."""
 
-    def control(z_new, z_t, u_t, K_t, k_t):
-        return jnp.clip(u_t + alpha * k_t + matvec(K_t, z_new - z_t), -limit, limit)
+    def control(zs_new, z_t, u_t, K_t, k_t):
+        dz = [z_i - z_t[i] for i, z_i in enumerate(zs_new)]
+        feedback = functools.reduce(
+            jnp.add, [K_t[:, j] * d[None] for j, d in enumerate(dz)]
+        )
+        return jnp.clip(u_t + alpha * k_t + feedback, -limit, limit)
 
-    def body(z_new, inputs):
-        u_new = control(z_new, *inputs)
-        return model(z_new, u_new), (z_new, u_new)
+    def body(zs_new, inputs):
+        u_new = control(zs_new, *inputs)
+        return model(params, zs_new, _components(u_new)), (zs_new, u_new)
 
-    z_last, (z_head, u_head) = jax.lax.scan(body, z0, (z[:-1], u[:-1], K[:-1], k[:-1]))
+    steps = (z[:-1], u[:-1], K[:-1], k[:-1])
+    z_last, (z_head, u_head) = jax.lax.scan(body, _components(z0), steps)
     u_last = control(z_last, z[-1], u[-1], K[-1], k[-1])
-    z_new = jnp.concatenate([z_head, z_last[None]], 0)
+    z_new = jnp.concatenate([jnp.stack(z_head, 1), jnp.stack(z_last)[None]], 0)
     u_new = jnp.concatenate([u_head, u_last[None]], 0)
     return z_new, u_new, _trajectory_cost(C, z_new, u_new)
 
@@ -222,11 +316,98 @@ class _Iterate(NamedTuple):
     done: jax.Array
 
 
-def ilqr(model, C: jax.Array, z0: jax.Array, u0: jax.Array, config: ILQRConfig):
-    """Box-constrained iLQR for ``z' = model(z, u)``: the best ``(u, z, cost)`` found.
+def _solve(model, config: ILQRConfig, params, C, z0, u0):
+    """:func:`ilqr` on batch-last arrays, every leaf with the same number of trailing
+    batch axes (size 1 where it is not batched)."""
+    limit = config.action_limit
+    steps = config.line_search_steps
+    alphas = jnp.asarray(config.line_search_decay ** np.arange(steps), u0.dtype)
+    leaves = jax.tree.leaves((params, C, z0, u0))
+    depth = z0.ndim - 1
+    batch = jnp.broadcast_shapes(*(jnp.shape(a)[jnp.ndim(a) - depth :] for a in leaves))
+    z0 = jnp.broadcast_to(z0, z0.shape[:1] + batch)
+    u0 = jnp.broadcast_to(u0, u0.shape[:2] + batch)
+    jacobians = jax.vmap(functools.partial(_jacobian, model), (None, 0, 0))
+    trials = jax.vmap(_forward, in_axes=(None,) * 8 + (0, None))
+
+    def iteration(it: _Iterate, index):
+        F = jacobians(params, it.z[:-1], it.u[:-1])
+        F = jnp.concatenate([F, jnp.zeros_like(F[:1])], 0)
+        K, k = _backward(C, F, it.z, it.u, limit)
+        tried = trials(model, params, C, z0, it.z, it.u, K, k, alphas, limit)
+        z_try, u_try, cost_try = tried
+        z, u, cost = _first_accepted(cost_try <= it.cost[None], tried)
+        full_step = jnp.sqrt(jnp.sum((u_try[0] - it.u) ** 2, (0, 1)))
+        improved = (index == 0) | (cost <= it.best_cost + BEST_COST_EPS)
+        stale = jnp.where(improved & (index > 0), 0, it.stale + 1)
+        keep = lambda new, old: _where(improved, new, old)  # noqa: E731
+        updated = _Iterate(
+            u=u,
+            z=z,
+            cost=cost,
+            best_u=keep(u, it.best_u),
+            best_z=keep(z, it.best_z),
+            best_cost=keep(cost, it.best_cost),
+            stale=stale,
+            done=(full_step < CONVERGENCE_EPS) | (stale > NOT_IMPROVED_LIMIT),
+        )
+        frozen = jax.tree.map(lambda old, new: _where(it.done, old, new), it, updated)
+        return frozen, None
+
+    z = _model_rollout(model, params, z0, u0)
+    cost = _trajectory_cost(C, z, u0)
+    init = _Iterate(
+        u=u0,
+        z=z,
+        cost=cost,
+        best_u=u0,
+        best_z=z,
+        best_cost=jnp.full(batch, jnp.inf, u0.dtype),
+        stale=jnp.zeros(batch, jnp.int32),
+        done=jnp.zeros(batch, bool),
+    )
+    last, _ = jax.lax.scan(iteration, init, jnp.arange(config.iterations))
+    return last.best_u, last.best_z, last.best_cost
+
+
+def _batched(model, config: ILQRConfig, depth: int):
+    """:func:`_solve` on leaves with ``depth`` trailing batch axes, as a
+    ``custom_vmap`` whose rule moves a further ``vmap`` axis last (a size-1 axis on
+    unbatched leaves) and calls the same at ``depth + 1``."""
+    solve = jax.custom_batching.custom_vmap(functools.partial(_solve, model, config))
+
+    @solve.def_vmap
+    def rule(axis_size, in_batched, params, C, z0, u0):
+        del axis_size
+        args = (params, C, z0, u0)
+        moved = jax.tree.map(
+            lambda x, b: jnp.moveaxis(x, 0, -1) if b else jnp.asarray(x)[..., None],
+            list(args),
+            list(in_batched),
+        )
+        out = _batched(model, config, depth + 1)(*moved)
+        return jax.tree.map(lambda y: jnp.moveaxis(y, -1, 0), out), (True,) * 3
+
+    return solve
+
+
+def ilqr(model, params, C: jax.Array, z0: jax.Array, u0: jax.Array, config: ILQRConfig):
+    """Box-constrained iLQR for ``z' = model(params, z, u)``: the best ``(u, z, cost)``
+    found.
+
+    Written for one problem; under ``jax.vmap`` (a ``custom_vmap``) it lays every
+    ``vmap`` axis last instead of batching the solver's tiny matrices, so that
+    XLA's loops run over the whole batch, contiguous (``benchmarks/compile_profile.py``
+    on the spacecraft's MPC). The model must therefore also work on batch-last
+    arrays, elementwise in the trailing axes, and it takes and gives the state by
+    components: ``model(params, zs, us) -> zs'``, with ``zs`` a tuple of ``nz``
+    arrays ``(...)``, ``us`` of ``m``, and every leaf of ``params`` carrying the
+    same trailing axes (size 1 where unbatched). No reverse-mode derivative (``custom_vmap`` has
+    none).
 
     Args:
-        model: ``(z: (nz,), u: (m,)) -> (nz,)``, differentiable.
+        model: the dynamics, differentiable; static.
+        params: pytree of the model's parameters.
         C: ``(nz + m, nz + m)`` cost of ``tau = [z; u]``.
         z0: ``(nz,)`` initial state. u0: ``(T, m)`` initial plan, in the box; its
             length is the horizon.
@@ -235,50 +416,4 @@ def ilqr(model, C: jax.Array, z0: jax.Array, u0: jax.Array, config: ILQRConfig):
     Returns:
         ``u: (T, m)``, ``z: (T, nz)`` and the scalar cost of the best plan.
     """
-    limit = config.action_limit
-    steps = config.line_search_steps
-    alphas = jnp.asarray(config.line_search_decay ** np.arange(steps), u0.dtype)
-    jacobians = jax.vmap(jax.jacfwd(model, argnums=(0, 1)))
-    trials = jax.vmap(_forward, in_axes=(None,) * 7 + (0, None))
-
-    def iteration(it: _Iterate, index):
-        F_z, F_u = jacobians(it.z[:-1], it.u[:-1])
-        F = jnp.concatenate([F_z, F_u], -1)
-        F = jnp.concatenate([F, jnp.zeros_like(F[:1])], 0)
-        K, k = _backward(C, F, it.z, it.u, limit)
-        z_try, u_try, cost_try = trials(model, C, z0, it.z, it.u, K, k, alphas, limit)
-        accepted = cost_try <= it.cost
-        pick = jnp.where(accepted.any(), jnp.argmax(accepted), steps - 1)
-        u, z, cost = u_try[pick], z_try[pick], cost_try[pick]
-        full_step = jnp.sqrt(jnp.sum((u_try[0] - it.u) ** 2))
-        improved = (index == 0) | (cost <= it.best_cost + BEST_COST_EPS)
-        stale = jnp.where(improved & (index > 0), 0, it.stale + 1)
-        updated = _Iterate(
-            u=u,
-            z=z,
-            cost=cost,
-            best_u=jnp.where(improved, u, it.best_u),
-            best_z=jnp.where(improved, z, it.best_z),
-            best_cost=jnp.where(improved, cost, it.best_cost),
-            stale=stale,
-            done=(full_step < CONVERGENCE_EPS) | (stale > NOT_IMPROVED_LIMIT),
-        )
-        frozen = jax.tree.map(
-            lambda old, new: jnp.where(it.done, old, new), it, updated
-        )
-        return frozen, None
-
-    z = _model_rollout(model, z0, u0)
-    cost = _trajectory_cost(C, z, u0)
-    init = _Iterate(
-        u=u0,
-        z=z,
-        cost=cost,
-        best_u=u0,
-        best_z=z,
-        best_cost=jnp.asarray(jnp.inf, u0.dtype),
-        stale=jnp.zeros((), jnp.int32),
-        done=jnp.zeros((), bool),
-    )
-    last, _ = jax.lax.scan(iteration, init, jnp.arange(config.iterations))
-    return last.best_u, last.best_z, last.best_cost
+    return _batched(model, config, 0)(params, C, z0, u0)

@@ -35,6 +35,7 @@ policy (``u = S x + M u_mpc``, with the executing state ``x`` of each step), and
 """
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -46,7 +47,7 @@ from jaxtransfer import _checks
 from jaxtransfer.control import authors_planner
 from jaxtransfer.control.authors_planner import AuthorsPlan
 from jaxtransfer.control.ilqr import ILQRConfig, ilqr
-from jaxtransfer.env import Env, EnvState, step
+from jaxtransfer.env import Env, EnvState, step, step_components
 from jaxtransfer.faults import Fault
 from jaxtransfer.rollout import StatefulPolicy, Trajectory, episode_returns, rollout
 from jaxtransfer.systems.base import Params
@@ -190,13 +191,6 @@ def _pack(env: Env, state: EnvState) -> jax.Array:
     return state.x
 
 
-def _unpack(env: Env, z: jax.Array) -> EnvState:
-    n = env.system.state_dim
-    if _carries_f_prev(env):
-        return EnvState(x=z[:n], f_prev=z[n:])
-    return EnvState(x=z, f_prev=jnp.zeros_like(z))
-
-
 def _model_cost(env: Env, C: jax.Array) -> jax.Array:
     """``C`` on ``[x; u]`` embedded in the model's ``[z; u]`` (zero on ``f_prev``)."""
     n, m = env.system.state_dim, env.system.action_dim
@@ -235,13 +229,27 @@ def plan(
     limit = config.solver.action_limit
     u_init = jnp.clip(u_init, -limit, limit)
 
-    def dynamics(z, u):
-        next_state, _, _ = step(env, model.params, model.fault, _unpack(env, z), u)
-        return _pack(env, next_state)
-
     z0 = _pack(env, state)
-    u, z, cost = ilqr(dynamics, _model_cost(env, model.C), z0, u_init, config.solver)
+    C = _model_cost(env, model.C)
+    dynamics = functools.partial(_dynamics, env)
+    u, z, cost = ilqr(
+        dynamics, (model.params, model.fault), C, z0, u_init, config.solver
+    )
     return Plan(u=u, x=z[:, : env.system.state_dim], cost=cost)
+
+
+def _dynamics(env: Env, model_params, zs: tuple, us: tuple) -> tuple:
+    """The model ``z' = (x', f)`` by components, as the iLQR takes it
+    (:func:`~jaxtransfer.env.step_components`; each component and each leaf of the
+    params with the same trailing batch axes)."""
+    params, fault = model_params
+    n = env.system.state_dim
+    entries = lambda F: tuple(tuple(F[i, j] for j in range(n)) for i in range(n))  # noqa: E731
+    fs = zs[n:] if _carries_f_prev(env) else None
+    xs, fs, _, _ = step_components(
+        env, params, entries(fault.F_A), entries(fault.F_B), zs[:n], fs, us
+    )
+    return xs + (fs if fs is not None else ())
 
 
 def make_mpc_policy(env: Env, config: MPCConfig) -> StatefulPolicy:
