@@ -16,8 +16,43 @@ def load() -> float:
     return round(os.getloadavg()[0], 2)
 
 
+def host_reference() -> dict:
+    """Seconds of two fixed single-thread workloads that run no library code (median
+    of 3), so that a slow host tells itself apart from a slow library: the same
+    machine type ran 5-7x slower on some days, with a normal load average."""
+    import numpy as np
+    import scipy.linalg
+
+    A, B = np.array([[0.0, 1.0], [-1.0, -0.1]]), np.array([[0.0], [1.0]])
+
+    def python_loop():
+        total = 0
+        for i in range(1_000_000):
+            total += i
+        return total
+
+    def care():
+        for _ in range(200):
+            scipy.linalg.solve_continuous_are(A, B, np.eye(2), np.eye(1))
+
+    def median_s(work):
+        times = []
+        for _ in range(3):
+            start = time.perf_counter()
+            work()
+            times.append(time.perf_counter() - start)
+        return round(sorted(times)[1], 4)
+
+    return {
+        "work": "a 1e6-step Python loop; 200 SciPy CAREs of a 2-state system",
+        "python_loop_s": median_s(python_loop),
+        "scipy_care_s": median_s(care),
+    }
+
+
 def provenance(argv: list[str] | None = None) -> dict:
-    """Command, commit, machine (``jaxtransfer._io.machine``) and the load now."""
+    """Command, commit, machine (``jaxtransfer._io.machine``), the host's
+    :func:`host_reference` timings and the load now."""
     from jaxtransfer._io import git_commit, machine
 
     argv = sys.argv if argv is None else argv
@@ -25,6 +60,7 @@ def provenance(argv: list[str] | None = None) -> dict:
         "command": "python " + " ".join([os.path.relpath(argv[0], ROOT), *argv[1:]]),
         "commit": git_commit(),
         "machine": machine(),
+        "host_reference": host_reference(),
         "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
         "load_start": list(os.getloadavg()),
     }

@@ -90,10 +90,21 @@ def whole_load(result: dict) -> str:
     return load_mark(start, end)
 
 
+def host_text(result: dict) -> str:
+    """The host reference timings (``_common.host_reference``), where recorded."""
+    host = result.get("host_reference")
+    if not isinstance(host, dict):
+        return "host reference not recorded"
+    return (
+        f"host reference: Python loop {host['python_loop_s']} s, "
+        f"SciPy CAREs {host['scipy_care_s']} s"
+    )
+
+
 def provenance(result: dict) -> str:
     return (
         f"`{result.get('command', '?')}` (commit {commit_text(result)}; "
-        f"{machine_text(result)}; {whole_load(result)})"
+        f"{machine_text(result)}; {whole_load(result)}; {host_text(result)})"
     )
 
 

@@ -81,3 +81,15 @@ def test_compile_profile_renders_one_row_per_profile(summarize, tmp_path):
     assert rows[0].startswith("| temperature/none | 20.0 | 4.0 | 5.0 | 2.0 | 4.0 |")
     assert rows[0].endswith("| 0.13 | 0.41 | 4 | 512.5 | load 0.5-2.0, **loaded** |")
     assert rows[1].endswith("| 4 | not recorded | load 0.5-2.0, **loaded** |")
+
+
+def test_provenance_names_the_host_reference_where_recorded(summarize):
+    result = {
+        "command": "python benchmarks/x.py",
+        "load_start": [0.5],
+        "load_end": [0.6],
+    }
+    assert summarize.provenance(result).endswith("; host reference not recorded)")
+    result["host_reference"] = {"python_loop_s": 0.21, "scipy_care_s": 0.3}
+    text = summarize.provenance(result)
+    assert text.endswith("; host reference: Python loop 0.21 s, SciPy CAREs 0.3 s)")

@@ -8,15 +8,23 @@ Minimises, over ``T`` stages of a model ``z' = model(z, u)``,
 as mpc.pytorch (Amos et al. 2018) does, following Tassa, Mansard and Todorov (2014).
 As there, there is no terminal state: the cost counts ``z_0 .. z_{T-1}``, so the last
 action only pays its own cost and is zero. From the initial plan, each of a fixed
-number of iterations (i) linearises the model along the current plan with
-``jax.jacfwd``, (ii) runs a Riccati backward pass whose control step solves the
-box-constrained QP (closed form for one control, projected Newton for more; clamped
-controls get zero feedback), and (iii) rolls the new plan out through the model with
-the step sizes ``decay^j``, keeping the first that does not raise the model cost (the
-last if none). The best plan seen is returned; the iterations freeze once the full
-step is below ``CONVERGENCE_EPS`` or more than ``NOT_IMPROVED_LIMIT`` in a row found no
-better plan. Nothing here knows an environment: :mod:`jaxtransfer.control.mpc` makes
-one the model.
+number of iterations (i) linearises the model along the current plan by forward-mode
+derivatives (``jax.jvp``, one per input direction), (ii) runs a Riccati backward pass
+whose control step solves the box-constrained QP (closed form for one control,
+projected Newton for more; clamped controls get zero feedback), and (iii) rolls the
+new plan out through the model with the step sizes ``decay^j``, keeping the first
+that does not raise the model cost (the last if none). The best plan seen is
+returned; the iterations freeze once the full step is below ``CONVERGENCE_EPS`` or
+more than ``NOT_IMPROVED_LIMIT`` in a row found no better plan. Nothing here knows an
+environment: :mod:`jaxtransfer.control.mpc` makes one the model.
+
+Layout. Every array of the solver carries its batch axes last (matrices ``(p, q,
+...)``), and :func:`ilqr` is a ``custom_vmap`` whose rule puts each ``vmap`` axis
+there instead of batching the solver: XLA's loops then run over the batch, whose
+entries are contiguous, not over tiny matrices, and the small solves are unrolled
+Cholesky on the entries, not one LAPACK call per matrix. The scans that step the
+model carry the state by components, so that XLA does not fuse every component's
+step into one loop per output entry.
 """
 
 import dataclasses
@@ -94,7 +102,8 @@ def _t(M: jax.Array) -> jax.Array:
 
 
 def _where(condition: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
-    """``jnp.where`` of a batch-shaped ``condition: (...)`` over ``a, b: (p, ..., ...)``."""
+    """``jnp.where`` of a batch-shaped ``condition: (...)`` over ``a, b`` with
+    leading axes of their own before the batch axes."""
     return jnp.where(
         condition.reshape((1,) * (a.ndim - condition.ndim) + condition.shape), a, b
     )
@@ -327,6 +336,13 @@ def _solve(model, config: ILQRConfig, params, C, z0, u0):
     batch = jnp.broadcast_shapes(*(jnp.shape(a)[jnp.ndim(a) - depth :] for a in leaves))
     z0 = jnp.broadcast_to(z0, z0.shape[:1] + batch)
     u0 = jnp.broadcast_to(u0, u0.shape[:2] + batch)
+    given = model
+
+    def model(params, zs, us):  # constant components (a zero drift) at the batch shape
+        return tuple(
+            jnp.broadcast_to(c, jnp.shape(zs[0])) for c in given(params, zs, us)
+        )
+
     jacobians = jax.vmap(functools.partial(_jacobian, model), (None, 0, 0))
     trials = jax.vmap(_forward, in_axes=(None,) * 8 + (0, None))
 

@@ -16,7 +16,7 @@ executing env's current ``f_prev`` (exact when the model is the plant), or
 ``"zero"``, as after a reset.
 
 ``MPCConfig.jacobians`` picks the planner. ``"exact"`` (the default) is the above:
-:func:`~jaxtransfer.control.ilqr.ilqr` with ``jax.jacfwd`` Jacobians of the model
+:func:`~jaxtransfer.control.ilqr.ilqr` with forward-mode (``jax.jvp``) Jacobians of the model
 ``(x, f_prev) -> (x', f)``. ``"authors"`` is the planner behind the paper's Table
 I(b), :mod:`jaxtransfer.control.authors_planner`: mpc.pytorch's finite-difference
 iLQR on a model env that kept the derivative of whatever it evaluated last,
@@ -72,7 +72,7 @@ class MPCConfig:
         f_prev: where a plan's integrator state ``f_prev`` comes from: ``"plant"``
             (the executing env's) or ``"zero"``. Ignored by integrators without one
             and by the authors' planner, which carries its own.
-        jacobians: ``"exact"``: the model's Jacobians by ``jax.jacfwd``;
+        jacobians: ``"exact"``: the model's Jacobians by forward-mode ``jax.jvp``;
             ``"authors"``: the authors' planner
             (:mod:`~jaxtransfer.control.authors_planner`), mpc.pytorch's finite
             differences with the model's stored derivative overwritten by every call.

@@ -93,7 +93,7 @@ class SweepConfig:
     refine_steps: int = 5
     """``lqr``: gradient steps of the ``refined`` strategy."""
     mpc_planner: str = "exact"
-    """``mpc``: ``"exact"`` Jacobians of the model (``jax.jacfwd``), or ``"authors"``:
+    """``mpc``: ``"exact"`` Jacobians of the model (forward mode, ``jax.jvp``), or ``"authors"``:
     mpc.pytorch's finite differences with the model's stored derivative overwritten
     by every call, as the authors' planner ran (Table I(b))."""
 

@@ -90,23 +90,44 @@ def field_components(
     input-field entries (``None`` for a structural zero).
 
     The array forms of a system without component functions are written for one
-    ``x: (n,)``, so they are ``jnp.vectorize``-d over the components' batch shape.
+    ``x: (n,)`` and its own params, so they are mapped over the components' batch
+    shape, and over the params' leaves too where those carry the batch axes after
+    their own (the iLQR's batch-last models).
     """
+    n, m = system.state_dim, system.action_dim
     if system.drift_components is not None:
         drift = tuple(system.drift_components(params, xs))
     else:
-        f = jnp.vectorize(lambda x: system.drift(params, x), signature="(n)->(n)")
-        drift = split(f(join(xs)))
+        drift = split(_per_state(system, params, xs, system.drift, (n,)))
     if system.input_components is not None:
         field = tuple(tuple(row) for row in system.input_components(params, xs))
     else:
-        n, m = system.state_dim, system.action_dim
-        g = jnp.vectorize(
-            lambda x: jnp.broadcast_to(system.input_field(params, x), (n, m)),
-            signature="(n)->(n,m)",
-        )(join(xs))
+        input_field = lambda p, x: jnp.broadcast_to(system.input_field(p, x), (n, m))  # noqa: E731
+        g = _per_state(system, params, xs, input_field, (n, m))
         field = tuple(tuple(g[..., i, j] for j in range(m)) for i in range(n))
     return drift, field
+
+
+def _per_state(system: System, params: Params, xs: Components, fn, shape) -> jax.Array:
+    """``fn(params, x: (n,)) -> shape`` over the batch: ``(*batch, *shape)``."""
+    x = join(jnp.broadcast_arrays(*xs))
+    batch = x.shape[:-1]
+    leaves, tree = jax.tree.flatten(params)
+    own = [jnp.ndim(leaf) for leaf in jax.tree.leaves(system.nominal_params)]
+    if all(jnp.ndim(leaf) == k for leaf, k in zip(leaves, own, strict=True)):
+        core = "(" + ",".join(f"d{i}" for i in range(len(shape))) + ")"
+        mapped = jnp.vectorize(lambda x: fn(params, x), signature=f"(n)->{core}")
+        return mapped(x)
+    # Leaves (*own, *batch): broadcast, flatten the batch, map one axis.
+    flat = [
+        jnp.broadcast_to(leaf, jnp.shape(leaf)[:k] + batch).reshape(
+            jnp.shape(leaf)[:k] + (-1,)
+        )
+        for leaf, k in zip(leaves, own, strict=True)
+    ]
+    one = lambda x, *leaves: fn(tree.unflatten(leaves), x)  # noqa: E731
+    out = jax.vmap(one, (0, *(-1,) * len(flat)))(x.reshape(-1, x.shape[-1]), *flat)
+    return out.reshape(batch + shape)
 
 
 def as_arrays(
