@@ -16,8 +16,8 @@ executing env's current ``f_prev`` (exact when the model is the plant), or
 ``"zero"``, as after a reset.
 
 ``MPCConfig.jacobians`` picks the planner. ``"exact"`` (the default) is the above:
-:func:`~jaxtransfer.control.ilqr.ilqr` with forward-mode (``jax.jvp``) Jacobians of the model
-``(x, f_prev) -> (x', f)``. ``"authors"`` is the planner behind the paper's Table
+:func:`~jaxtransfer.control.ilqr.ilqr` with forward-mode (``jax.jvp``) Jacobians of
+the model ``(x, f_prev) -> (x', f)``. ``"authors"`` is the planner behind the paper's Table
 I(b), :mod:`jaxtransfer.control.authors_planner`: mpc.pytorch's finite-difference
 iLQR on a model env that kept the derivative of whatever it evaluated last,
 finite-difference probes included, in a hidden ``dxdt``; that stored derivative is
@@ -210,8 +210,9 @@ def plan(
 ) -> Plan:
     """Plan ``T`` actions from ``state`` on ``model``.
 
-    Pure; ``jit`` and ``vmap`` it (``env`` and ``config`` are static). The model's
-    ``f_prev`` is ``state.f_prev`` (pass zeros for ``config.f_prev="zero"``).
+    Pure; ``jit`` and ``vmap`` it (``env`` and ``config`` are static; under ``vmap``
+    the solver lays the batch last, see :func:`~jaxtransfer.control.ilqr.ilqr`). The
+    model's ``f_prev`` is ``state.f_prev`` (pass zeros for ``config.f_prev="zero"``).
 
     Args:
         env: the model's env (integrator, angle wrap); static.
