@@ -325,6 +325,12 @@ class _Iterate(NamedTuple):
     done: jax.Array
 
 
+def _at_batch_shape(model, params, zs, us):
+    """``model``'s components broadcast to the state's batch shape (a model may give
+    a constant component, such as a zero drift entry)."""
+    return tuple(jnp.broadcast_to(c, jnp.shape(zs[0])) for c in model(params, zs, us))
+
+
 def _solve(model, config: ILQRConfig, params, C, z0, u0):
     """:func:`ilqr` on batch-last arrays, every leaf with the same number of trailing
     batch axes (size 1 where it is not batched)."""
@@ -336,13 +342,7 @@ def _solve(model, config: ILQRConfig, params, C, z0, u0):
     batch = jnp.broadcast_shapes(*(jnp.shape(a)[jnp.ndim(a) - depth :] for a in leaves))
     z0 = jnp.broadcast_to(z0, z0.shape[:1] + batch)
     u0 = jnp.broadcast_to(u0, u0.shape[:2] + batch)
-    given = model
-
-    def model(params, zs, us):  # constant components (a zero drift) at the batch shape
-        return tuple(
-            jnp.broadcast_to(c, jnp.shape(zs[0])) for c in given(params, zs, us)
-        )
-
+    model = functools.partial(_at_batch_shape, model)
     jacobians = jax.vmap(functools.partial(_jacobian, model), (None, 0, 0))
     trials = jax.vmap(_forward, in_axes=(None,) * 8 + (0, None))
 
