@@ -113,6 +113,7 @@ def sweep(args: argparse.Namespace, command: str) -> None:
     out = args.out if args.out is not None else Path("results") / "sweeps" / family
     own = [f"{c.system}/{c.controller}/{name}" for c in configs for name in SWEEP_FILES]
     check_out(out, [*TOP_FILES, *own])
+    record_out(out, own)  # now, so that a sweep killed after one pair resumes here
     commit = _io.git_commit()  # the code this process loaded, not the tree at the end
     if args.workers > 1:
         _run_workers(args.workers, configs, out, args.argv)
@@ -136,7 +137,7 @@ def sweep(args: argparse.Namespace, command: str) -> None:
         table += f"\nSafe-adaptation strategies (docs/safety.md):\n\n{strategies}"
     if tuning := fine_tuning_table(summaries):
         table += f"\nRL fine-tuning, time to threshold (docs/sweeps.md):\n\n{tuning}"
-    record_out(out, [*own, *(p.name for p in figures), "README.md"])
+    record_out(out, [*(p.name for p in figures), "README.md"])
     _io.write_atomic(
         out / "README.md",
         f"# Sweep: {args.family}\n\nCommand: `{command}` (preset {args.preset}, seed "

@@ -219,6 +219,29 @@ def test_sweep_leaves_files_it_did_not_write_alone(tmp_path):
     assert (out / "transfer_outcomes.png").exists()
 
 
+def test_sweep_killed_after_one_pair_resumes_in_its_folder(tmp_path, monkeypatch):
+    from jaxtransfer import experiments
+    from jaxtransfer.cli import main
+
+    argv = ["sweep", "--system", "temperature,spring_mass", "--faults", "4"]
+    argv += ["--chunk-size", "4", "--strategy", "none", "--no-compile-cache"]
+    argv += ["--out", str(tmp_path)]
+    real_run_sweep = experiments.run_sweep
+
+    def killed_on_the_second_pair(config, *args, **kwargs):
+        if config.system == "spring_mass":
+            raise KeyboardInterrupt
+        return real_run_sweep(config, *args, **kwargs)
+
+    monkeypatch.setattr(experiments, "run_sweep", killed_on_the_second_pair)
+    with pytest.raises(KeyboardInterrupt):
+        main(argv)
+    assert (tmp_path / "temperature" / "lqr" / "arrays.npz").exists()
+    monkeypatch.setattr(experiments, "run_sweep", real_run_sweep)
+    assert main(argv) == 0
+    assert (tmp_path / "spring_mass" / "lqr" / "arrays.npz").exists()
+
+
 def test_two_host_devices_give_the_same_arrays(tmp_path):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     args = ["sweep", "--system", "spring_mass", "--faults", "8", "--chunk-size", "4"]
