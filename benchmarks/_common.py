@@ -51,8 +51,10 @@ def host_reference() -> dict:
 
 
 def provenance(argv: list[str] | None = None) -> dict:
-    """Command, commit, machine (``jaxtransfer._io.machine``), the host's
+    """Command, commit, machine (``jaxtransfer._io.machine``), where the library was
+    imported from (``PYTHONPATH`` may point at another checkout), the host's
     :func:`host_reference` timings and the load now."""
+    import jaxtransfer
     from jaxtransfer._io import git_commit, machine
 
     argv = sys.argv if argv is None else argv
@@ -60,6 +62,7 @@ def provenance(argv: list[str] | None = None) -> dict:
         "command": "python " + " ".join([os.path.relpath(argv[0], ROOT), *argv[1:]]),
         "commit": git_commit(),
         "machine": machine(),
+        "library": str(Path(jaxtransfer.__file__).resolve().parent),
         "host_reference": host_reference(),
         "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
         "load_start": list(os.getloadavg()),

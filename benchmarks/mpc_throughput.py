@@ -30,11 +30,14 @@ import numpy as np
 
 from jaxtransfer import faults as fault_families
 from jaxtransfer import make
-from jaxtransfer._io import git_commit, machine, write_atomic
+from jaxtransfer._io import write_atomic
 from jaxtransfer.control.ilqr import BEST_COST_EPS, CONVERGENCE_EPS, NOT_IMPROVED_LIMIT
 from jaxtransfer.control.mpc import cost_matrix, mpc_config, mpc_returns
 from jaxtransfer.env import initial_states
 from jaxtransfer.systems import NAMES
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import finish, provenance  # noqa: E402
 
 # ---------------------------------------------------------------------------------
 # The baseline: the four systems and the planner in NumPy (float64).
@@ -325,6 +328,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.faults < 1 or not 1 <= args.numpy_faults <= args.faults:
         parser.error("need --faults >= 1 and 1 <= --numpy-faults <= --faults")
+    record = provenance(None if argv is None else [__file__, *argv])
     rows = []
     for name in args.systems:
         rows.append(
@@ -345,18 +349,14 @@ def main(argv=None) -> int:
             f" | returns rel diff {row['numpy_vs_jax_return_rel']:.1e}",
             flush=True,
         )
-    result = {
+    result = record | {
         "benchmark": "mpc_throughput",
         "preset": args.preset,
         "fault_family": "diagonal",
         "row": "pi_mpc (plan on the target model, act on it)",
         "systems": rows,
-        "machine": machine(),
-        "commit": git_commit(),
-        "command": "python benchmarks/mpc_throughput.py "
-        + " ".join(argv or sys.argv[1:]),
     }
-    write_atomic(args.out, json.dumps(result, indent=1) + "\n")
+    write_atomic(args.out, json.dumps(finish(result), indent=1) + "\n")
     return 0
 
 

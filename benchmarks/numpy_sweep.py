@@ -77,6 +77,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.linalg
+from _common import finish, provenance
 from soa_rollout import (
     FLUSH_EVERY,
     SYSTEMS,
@@ -87,7 +88,6 @@ from soa_rollout import (
     flush_subnormals,
     initial_carry,
     layout,
-    machine,
     sample_faults,
     source_gain,
 )
@@ -661,11 +661,8 @@ def main():
 
     env = dict(os.environ)
     env.setdefault("OPENBLAS_NUM_THREADS", "1")
-    result = {
-        "command": "python " + " ".join(sys.argv),
-        "machine": machine(),
-        "OPENBLAS_NUM_THREADS": env["OPENBLAS_NUM_THREADS"],
-        "load_start": os.getloadavg(),
+    result = provenance() | {
+        "OPENBLAS_NUM_THREADS": env["OPENBLAS_NUM_THREADS"],  # the workers'
         "faults": args.faults,
         "family": args.family,
         "preset": args.preset,
@@ -747,9 +744,8 @@ def main():
                 "same_faults": same_faults,
                 "source_fit": source,
             } | agreement(ours, library)
-    result["load_end"] = os.getloadavg()
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    args.out.write_text(json.dumps(finish(result), indent=1) + "\n")
     print(
         f"numpy batched process {wall:.2f} s, library process {wall_lib:.2f} s",
         file=sys.stderr,

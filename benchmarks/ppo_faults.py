@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtransfer import faults as faults_lib
-from jaxtransfer._io import git_commit, load_average, machine, write_atomic
+from jaxtransfer._io import load_average, write_atomic
 from jaxtransfer.env import initial_states, reset, sample_initial_states
 from jaxtransfer.rl import config_networks, make_train, sb3_config
 from jaxtransfer.rl.ppo import (
@@ -61,8 +61,8 @@ from jaxtransfer.rl.ppo import (
 )
 from jaxtransfer.rollout import episode_returns
 
-LOADED = 1.5
-"""Figures measured while the 1-minute load average was above this are marked."""
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import LOADED, finish, provenance  # noqa: E402
 
 
 def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
@@ -405,10 +405,11 @@ def main(argv=None) -> int:
         "--out", type=Path, default=Path("results/benchmarks/ppo_faults.json")
     )
     args = parser.parse_args(argv)
+    record = provenance(None if argv is None else [__file__, *argv])
     config = sb3_config(args.system, args.preset, budget_scale=args.budget_scale)
     n = config.env.system.state_dim
     faults = faults_lib.diagonal(jax.random.key(0), args.faults, n)
-    result = {
+    result = record | {
         "benchmark": "ppo_faults",
         "system": args.system,
         "preset": args.preset,
@@ -430,12 +431,7 @@ def main(argv=None) -> int:
         result["throughput"]["loadavg_end"][:1],
     ]
     result["loaded"] = any(v and v[0] > LOADED for v in loads)
-    result["machine"] = machine()
-    result["commit"] = git_commit()
-    result["command"] = "python benchmarks/ppo_faults.py " + " ".join(
-        argv if argv is not None else sys.argv[1:]
-    )
-    write_atomic(args.out, json.dumps(result, indent=1) + "\n")
+    write_atomic(args.out, json.dumps(finish(result), indent=1) + "\n")
     summary = {
         "env_steps_per_s": result["throughput"]["env_steps_per_s"],
         "compile_s": result["throughput"]["compile_s"],

@@ -54,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtransfer import no_fault
-from jaxtransfer._io import git_commit, machine, write_atomic
+from jaxtransfer._io import write_atomic
 from jaxtransfer.env import reset
 from jaxtransfer.rl import config_networks, make_train, sb3_config
 from jaxtransfer.rl.ppo import (
@@ -65,6 +65,9 @@ from jaxtransfer.rl.ppo import (
     make_optimizer,
     make_sgd_step,
 )
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import finish, provenance  # noqa: E402
 
 LINEAR_SYSTEMS = ("temperature", "spring_mass")
 
@@ -466,6 +469,7 @@ def main(argv=None) -> int:
     if args.probe:
         print(json.dumps(probe_child(args)))
         return 0
+    record = provenance(None if argv is None else [__file__, *argv])
 
     config = sb3_config(args.system, args.preset, total_timesteps=args.timesteps)
     load_start = os.getloadavg()
@@ -522,16 +526,14 @@ def main(argv=None) -> int:
         "brax_defaults_note": BRAX_DEFAULTS_NOTE,
         "probes": probes,
         "ratios": {k: round(v, 3) for k, v in ratios.items()},
-        "machine": machine()
+        "machine": record["machine"]
         | {
             "affinity": sorted(os.sched_getaffinity(0)),
             "loadavg_start": load_start,
             "loadavg_end": os.getloadavg(),
         },
-        "commit": git_commit(),
-        "command": "python benchmarks/ppo_peers.py " + " ".join(argv or sys.argv[1:]),
     }
-    write_atomic(args.out, json.dumps(result, indent=1) + "\n")
+    write_atomic(args.out, json.dumps(finish(record | result), indent=1) + "\n")
     summary = {
         "ours": [(e["seeds"], e["env_steps_per_s"], e["gflops"]) for e in ours],
         "sb3": _rate(sb3),

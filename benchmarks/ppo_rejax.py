@@ -55,12 +55,14 @@ from flax import struct
 
 import jaxtransfer
 from jaxtransfer import Settings, System, no_fault
-from jaxtransfer._io import git_commit, load_average, machine, write_atomic
+from jaxtransfer._io import load_average, write_atomic
 from jaxtransfer.env import EnvState, sample_initial_states, step
 from jaxtransfer.rl import PPOConfig, config_networks, make_train
 from jaxtransfer.rollout import episode_returns
 
-LOADED = 1.5
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import LOADED, finish, provenance  # noqa: E402
+
 NAME = "cartpole_v1"
 SETTINGS = {  # the issue's CartPole config (both libraries)
     "num_envs": 4,
@@ -303,6 +305,7 @@ def main(argv=None) -> int:
         "--out", type=Path, default=Path("results/benchmarks/ppo_rejax.json")
     )
     args = parser.parse_args(argv)
+    record = provenance(None if argv is None else [__file__, *argv])
     register()
     configs = {"issue": SETTINGS} | (
         {"rejax_yaml": REJAX_YAML} if args.rejax_yaml else {}
@@ -325,18 +328,14 @@ def main(argv=None) -> int:
         print(" returns:", ours["final_return"],
               *(p["final_return"] for p in (same_env, own_env) if isinstance(p, dict)))  # fmt: skip
     loads = [r["ours"]["loadavg_start"][:1] for r in rows.values()]
-    result = {
+    result = record | {
         "benchmark": "ppo_rejax",
         "target": "issue 11 target 10: ours / rejax >= 1.5x env-steps/s at the same "
         "final return (500)",
         "configs": rows,
         "loaded": any(v and v[0] > LOADED for v in loads),
-        "machine": machine(),
-        "commit": git_commit(),
-        "command": "python benchmarks/ppo_rejax.py "
-        + " ".join(argv if argv is not None else sys.argv[1:]),
     }
-    write_atomic(args.out, json.dumps(result, indent=1) + "\n")
+    write_atomic(args.out, json.dumps(finish(result), indent=1) + "\n")
     return 0
 
 

@@ -35,9 +35,11 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxtransfer._io import git_commit, load_average, machine, write_atomic
+from jaxtransfer._io import load_average, write_atomic
 
-LOADED = 1.5
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import LOADED, finish, provenance  # noqa: E402
+
 SYSTEMS = ("temperature", "spring_mass", "pendulum", "cartpole")
 
 
@@ -291,6 +293,7 @@ def main(argv=None) -> int:
     if not 0 < args.sb3_budget_scale <= 1:
         parser.error("--sb3-budget-scale must be in (0, 1]")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    record = provenance(None if argv is None else [__file__, *argv])
     from jaxtransfer.rl import sb3_config
 
     rows = {}
@@ -326,12 +329,8 @@ def main(argv=None) -> int:
             (r["ratio_cold"] for r in rows.values() if "ratio_cold" in r),
             default=math.nan,
         ),
-        "machine": machine(),
-        "commit": git_commit(),
-        "command": "python benchmarks/ppo_sb3.py "
-        + " ".join(argv if argv is not None else sys.argv[1:]),
     }
-    write_atomic(args.out, json.dumps(result, indent=1) + "\n")
+    write_atomic(args.out, json.dumps(finish(record | result), indent=1) + "\n")
     return 0
 
 

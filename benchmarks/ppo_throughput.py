@@ -20,9 +20,12 @@ from pathlib import Path
 import jax
 
 from jaxtransfer import no_fault
-from jaxtransfer._io import git_commit, machine, write_atomic
+from jaxtransfer._io import write_atomic
 from jaxtransfer.rl import config_networks, make_train, sb3_config
 from jaxtransfer.systems import NAMES
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import finish, provenance  # noqa: E402
 
 
 def time_ours(config, seeds: int, repeats: int) -> dict:
@@ -73,8 +76,9 @@ def main(argv=None) -> int:
         "--out", type=Path, default=Path("results/benchmarks/ppo_throughput.json")
     )
     args = parser.parse_args(argv)
+    record = provenance(None if argv is None else [__file__, *argv])
     config = sb3_config(args.system, args.preset, budget_scale=args.budget_scale)
-    result = {
+    result = record | {
         "benchmark": "ppo_throughput",
         "system": args.system,
         "preset": args.preset,
@@ -82,12 +86,8 @@ def main(argv=None) -> int:
         "config": {k: v for k, v in vars(config).items() if not k.startswith("_")},
         "ours": [time_ours(config, seeds, args.repeats) for seeds in args.seeds],
         "sb3": time_sb3(config),
-        "machine": machine(),
-        "commit": git_commit(),
-        "command": "python benchmarks/ppo_throughput.py "
-        + " ".join(argv or sys.argv[1:]),
     }
-    write_atomic(args.out, json.dumps(result, indent=1) + "\n")
+    write_atomic(args.out, json.dumps(finish(result), indent=1) + "\n")
     print(json.dumps(result["ours"], indent=1))
     return 0
 

@@ -63,8 +63,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
-import subprocess
 import sys
 import time
 import types
@@ -72,10 +70,11 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import LOADED, finish, provenance  # noqa: E402
+
 SYSTEMS = ("temperature", "spring_mass", "pendulum", "cartpole")
 PRESETS = ("paper", "clean")
-LOADED = 1.5
-"""A figure measured while the 1-minute load average exceeded this is marked."""
 FLUSH_EVERY = 16
 """NumPy loops call :func:`flush_subnormals` once per this many steps."""
 UNROLL = {"lagged_trapezoid": 2, "rk4": 1}
@@ -550,51 +549,6 @@ def initial_states(env, episodes, seed):
     return np.asarray(jaxtransfer.initial_states(env, episodes, seed), np.float32)
 
 
-def git_commit() -> str | None:
-    """The checkout's HEAD commit, with ``+dirty`` when the library has local changes."""
-    try:
-        run = lambda *a: subprocess.run(
-            ["git", *a], capture_output=True, text=True, check=True
-        ).stdout.strip()
-        head = run("rev-parse", "HEAD")
-        dirty = run("status", "--porcelain", "--", "jaxtransfer")
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return head + ("+dirty" if dirty else "")
-
-
-def machine() -> dict:
-    """Platform, cores, versions, JAX devices, BLAS threading, the library's location
-    (``PYTHONPATH`` may point at a snapshot of it) and the checkout's commit."""
-    import jax
-
-    import jaxtransfer
-
-    library = Path(jaxtransfer.__file__).resolve().parent
-    checkout = Path(__file__).resolve().parents[1]
-    try:
-        from threadpoolctl import threadpool_info
-
-        threads = threadpool_info()
-    except ImportError:
-        threads = "threadpoolctl not installed"
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor(),
-        "cpu_count": os.cpu_count(),
-        "python": sys.version.split()[0],
-        "jax": jax.__version__,
-        "numpy": np.__version__,
-        "devices": [str(d) for d in jax.devices()],
-        "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
-        "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"),
-        "threadpools": threads,
-        "jaxtransfer": str(library),
-        "jaxtransfer_from_this_checkout": library.is_relative_to(checkout),
-        "commit": git_commit(),
-    }
-
-
 def timed(fn, args, repeats):
     """``(first_call_s, warm_median_s, load_start, load_end, output)`` of ``fn(*args)``."""
     import jax
@@ -795,10 +749,7 @@ def main():
     if args.hlo:
         print_hlo(systems[0], presets[0], args)
         return
-    result = {
-        "command": "python " + " ".join(sys.argv),
-        "machine": machine(),
-        "load_start": os.getloadavg(),
+    result = provenance() | {
         "faults": args.faults,
         "episodes": args.episodes,
         "repeats": args.repeats,
@@ -819,9 +770,8 @@ def main():
                 file=sys.stderr,
                 flush=True,
             )
-    result["load_end"] = os.getloadavg()
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    args.out.write_text(json.dumps(finish(result), indent=1) + "\n")
 
 
 if __name__ == "__main__":
