@@ -62,7 +62,7 @@ def provenance(argv: list[str] | None = None) -> dict:
         "command": "python " + " ".join([os.path.relpath(argv[0], ROOT), *argv[1:]]),
         "commit": git_commit(),
         "machine": machine(),
-        "library": str(Path(jaxtransfer.__file__).resolve().parent),
+        "imported_from": str(Path(jaxtransfer.__file__).resolve().parent),
         "host_reference": host_reference(),
         "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
         "load_start": list(os.getloadavg()),
