@@ -90,9 +90,12 @@ def figure(seconds: float, load_start: float, load_end: float, **extra) -> dict:
 
 
 def run_process(command: list[str], env: dict | None = None, timeout: float = 1800.0):
-    """Run ``command`` to completion: ``figure(wall_s, ..., peak_rss_mb=...)``.
+    """Run ``command`` to completion: ``figure(wall_s, ..., peak_rss_mb=..., cpu_s=...,
+    cores=...)``.
 
-    The peak resident set size is the child's own (``wait4``), in MiB.
+    From ``wait4``: the child's peak resident set size in MiB, and the CPU time (user +
+    system) of the child and the descendants it waited for (``--workers``' processes);
+    ``cores`` is CPU time over wall time.
 
     Raises:
         subprocess.CalledProcessError: for a non-zero exit (stderr's tail attached).
@@ -119,8 +122,14 @@ def run_process(command: list[str], env: dict | None = None, timeout: float = 18
         error = child.stderr.read()
     if code != 0:
         raise subprocess.CalledProcessError(code, command, stderr=error[-2000:])
+    cpu = usage.ru_utime + usage.ru_stime
     return figure(
-        wall, load_start, load(), peak_rss_mb=round(usage.ru_maxrss / 1024, 1)
+        wall,
+        load_start,
+        load(),
+        peak_rss_mb=round(usage.ru_maxrss / 1024, 1),
+        cpu_s=round(cpu, 3),
+        cores=round(cpu / wall, 2),
     )
 
 

@@ -347,11 +347,25 @@ def stage_profiles(args) -> dict:
 
 
 def workers(args, tmp: Path, env: dict) -> dict:
-    """Target 6: ``--workers 2`` against ``--workers 1``, both from a filled cache."""
+    """Target 6: ``--workers 2`` against ``--workers 1``, both from a filled cache.
+
+    One worker is the CLI's own process, whose XLA runs its intra-op threads on every
+    core; ``workers_1_one_thread`` is that process held to one XLA thread (the flags
+    each ``--workers`` process gets), the like-for-like reference for two workers."""
+    from jaxtransfer.sweep_command import WORKER_XLA_FLAGS
+
     env = env | {"JAXTRANSFER_CACHE_DIR": str(tmp / "compile_cache")}
+    one_thread = env | {"XLA_FLAGS": WORKER_XLA_FLAGS}
     chunk = str(args.workers_chunk)
     result = {}
-    for label, count in (("fill", 2), ("workers_1", 1), ("workers_2", 2)):
+    runs = (
+        ("fill", 2, env),
+        ("fill_one_thread", 1, one_thread),
+        ("workers_1", 1, env),
+        ("workers_1_one_thread", 1, one_thread),
+        ("workers_2", 2, env),
+    )
+    for label, count, label_env in runs:
         command = sweep_command(
             tmp / label,
             args.faults,
@@ -361,8 +375,9 @@ def workers(args, tmp: Path, env: dict) -> dict:
             "--workers",
             str(count),
         )
-        result[label] = run_process(command, env)
-    del result["fill"]  # it only fills the cache of the worker processes
+        result[label] = run_process(command, label_env)
+    # The fills only fill the cache (its keys include the XLA flags).
+    del result["fill"], result["fill_one_thread"]
     identical = []
     for name in args.systems:
         one = np.load(tmp / "workers_1" / name / "lqr" / "arrays.npz")
@@ -370,6 +385,9 @@ def workers(args, tmp: Path, env: dict) -> dict:
         identical += [np.array_equal(one[k], two[k], equal_nan=True) for k in one.files]
     result["arrays_identical"] = all(identical)
     result["speedup"] = round(result["workers_1"]["s"] / result["workers_2"]["s"], 2)
+    result["speedup_over_one_thread"] = round(
+        result["workers_1_one_thread"]["s"] / result["workers_2"]["s"], 2
+    )
     result["command"] = (
         f"jaxtransfer sweep --system {','.join(args.systems)} --controller lqr "
         f"--faults {args.faults} --strategy none --chunk-size {chunk} --workers N "

@@ -19,7 +19,8 @@ import numpy as np
 
 def git_commit() -> str:
     """The current commit of the source tree (``+dirty`` if it has uncommitted
-    changes to tracked files), or ``"unknown"`` outside a checkout."""
+    changes to tracked files outside ``results/``, which holds outputs, not code), or
+    ``"unknown"`` outside a checkout."""
 
     def git(*args: str) -> str:
         return subprocess.run(
@@ -32,7 +33,13 @@ def git_commit() -> str:
 
     try:
         commit = git("rev-parse", "--short", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no")
+        dirty = git(
+            "status",
+            "--porcelain",
+            "--untracked-files=no",
+            "--",
+            ":(top,exclude)results",
+        )
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return commit + ("+dirty" if dirty else "")
@@ -74,13 +81,31 @@ def load_average() -> list[float]:
         return []
 
 
+def _cpu_model() -> str:
+    """``/proc/cpuinfo``'s model name and vector extensions (Linux leaves
+    ``platform.processor`` empty), e.g. ``"AMD EPYC (avx2, fma)"``, or ``""``."""
+    try:
+        with open("/proc/cpuinfo") as file:
+            info = dict(
+                line.split(":", 1)
+                for line in file.read().split("\n\n")[0].splitlines()
+                if ":" in line
+            )
+    except OSError:
+        return ""
+    info = {k.strip(): v.strip() for k, v in info.items()}
+    simd = [f for f in ("avx2", "avx512f", "fma") if f in info.get("flags", "").split()]
+    model = info.get("model name", "")
+    return f"{model} ({', '.join(simd)})" if simd else model
+
+
 def machine() -> dict:
     """Platform, cores, versions, JAX devices and the load average now."""
     import jax
 
     return {
         "platform": platform.platform(),
-        "processor": platform.processor(),
+        "processor": platform.processor() or _cpu_model(),
         "cpu_count": os.cpu_count(),
         "jax": jax.__version__,
         "devices": [str(d) for d in jax.devices()],
