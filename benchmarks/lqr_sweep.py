@@ -360,7 +360,7 @@ def workers(args, tmp: Path, env: dict) -> dict:
     result = {}
     runs = (
         ("fill", 2, env),
-        ("fill_one_thread", 1, one_thread),
+        ("fill_one_process", 1, env),
         ("workers_1", 1, env),
         ("workers_1_one_thread", 1, one_thread),
         ("workers_2", 2, env),
@@ -376,8 +376,9 @@ def workers(args, tmp: Path, env: dict) -> dict:
             str(count),
         )
         result[label] = run_process(command, label_env)
-    # The fills only fill the cache (its keys include the XLA flags).
-    del result["fill"], result["fill_one_thread"]
+    # The fills only fill the cache, once per set of XLA flags (part of its key): the
+    # workers' flags, which are also the one-thread run's, and the default ones.
+    del result["fill"], result["fill_one_process"]
     identical = []
     for name in args.systems:
         one = np.load(tmp / "workers_1" / name / "lqr" / "arrays.npz")

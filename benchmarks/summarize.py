@@ -333,7 +333,7 @@ def target_cores(results):
     measured = (
         f"{_size(lqr)}: `--workers 2` ({seconds(workers['workers_2'])}) {reference}"
         f"over the default one process {workers['speedup']}x ({seconds(workers['workers_1'])}"
-        f"{_cores(workers['workers_1'])}; its XLA threads run on every core); arrays "
+        f"{_cores(workers['workers_1'])}, XLA's default intra-op threads); arrays "
         f"identical: {workers['arrays_identical']}; `--devices 2` at chunk "
         f"{devices.get('chunk_size', '?')}: {dev} {stamp(lqr)}"
     )

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import finish, load, provenance  # noqa: E402
+from _common import LOADED, finish, load, provenance  # noqa: E402
 from soa_rollout import initial_states, library_returns, sample_faults, source_gain  # noqa: E402
 
 import jaxtransfer  # noqa: E402
@@ -113,27 +113,22 @@ def benchmark(name: str, args) -> dict:
             times[label].append(time.perf_counter() - start)
     load_end = load()
     exact = returns["exact"]
+    warm = {label: statistics.median(times[label]) for label in VARIANTS}
     for label in VARIANTS:
-        warm = statistics.median(times[label])
         rel = np.abs(returns[label] - exact) / np.maximum(np.abs(exact), 1e-6)
         entry[label] |= {
-            "warm_s": round(warm, 4),
-            "msteps_per_s": round(steps / warm / 1e6, 1),
+            "warm_s": round(warm[label], 4),
+            "msteps_per_s": round(steps / warm[label] / 1e6, 1),
+            "over_exact": round(warm["exact"] / warm[label], 2),
             "returns_max_rel_diff_vs_exact": float(rel.max()),
             "episodes_rel_diff_above_1e-3": float((rel > 1e-3).mean()),
         }
-        entry[label]["over_exact"] = round(times_ratio(times, label), 2)
     return entry | {
         "env_steps": steps,
         "load_start": load_start,
         "load_end": load_end,
-        "loaded": max(load_start, load_end) > 1.5,
+        "loaded": max(load_start, load_end) > LOADED,
     }
-
-
-def times_ratio(times: dict, label: str) -> float:
-    """Speed of ``label`` over ``exact``, from the medians."""
-    return statistics.median(times["exact"]) / statistics.median(times[label])
 
 
 def main():
