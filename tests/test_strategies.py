@@ -230,3 +230,57 @@ def test_tune_gate_refuses_a_folder_without_sweeps(tmp_path, capsys):
     assert exit_.value.code == 2
     assert "no **/lqr/arrays.npz under" in capsys.readouterr().err.splitlines()[-1]
     assert not (tmp_path / "tuning.json").exists()
+
+
+def test_the_strategies_draw_from_keys_no_other_stream_uses():
+    from jaxtransfer.faults import FAMILIES
+    from jaxtransfer.rollout import NOISE_STREAMS
+
+    root = jax.random.key(0)
+
+    def per_fault(base):  # (128,) keys fold_in(base, i), fault i's
+        return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(128))
+
+    def data(keys):
+        return {
+            tuple(k) for k in np.asarray(jax.random.key_data(jnp.concatenate(keys)))
+        }
+
+    # Every other stream of a sweep: evaluation states (the root key), buffer states
+    # (1), fault families, PPO's seed streams (0-4) and the noise bases (100 + s),
+    # each with its per-fault keys and the splits the fault samplers take.
+    others = [root[None]]
+    for stream in {1, *range(5), *map(FAMILIES.index, FAMILIES)} | {
+        100 + s for s in NOISE_STREAMS.values()
+    }:
+        base = jax.random.fold_in(root, stream)
+        others += [base[None], per_fault(base), jax.random.split(base, 5)]
+    forecast = jax.random.fold_in(root, strategies.STREAMS["forecast_states"])
+    bootstrap = per_fault(jax.random.fold_in(root, strategies.STREAMS["bootstrap"]))
+    bootstrap_draws = jax.vmap(lambda k: jax.random.split(k, 8))(bootstrap)
+    ours = [forecast[None], bootstrap, bootstrap_draws.reshape(-1)]
+    assert not data(ours) & data(others)
+
+
+def test_only_sweeps_with_strategies_carry_the_strategies_version(monkeypatch):
+    from jaxtransfer.experiments import SweepConfig
+
+    configs = {
+        "lqr, all": SweepConfig(system="spring_mass", controller="lqr"),
+        "lqr, plain": SweepConfig(
+            system="spring_mass", controller="lqr", strategy="plain"
+        ),
+        "lqr, none": SweepConfig(
+            system="spring_mass", controller="lqr", strategy="none"
+        ),
+        "mpc": SweepConfig(system="spring_mass", controller="mpc"),
+        "ppo": SweepConfig(system="spring_mass", controller="ppo"),
+    }
+    before = {name: config.fingerprint() for name, config in configs.items()}
+    monkeypatch.setattr(
+        strategies, "STRATEGIES_VERSION", strategies.STRATEGIES_VERSION + 1
+    )
+    moved = {
+        name for name, config in configs.items() if config.fingerprint() != before[name]
+    }
+    assert moved == {"lqr, all", "lqr, plain"}

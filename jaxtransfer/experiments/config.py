@@ -14,7 +14,9 @@ RESULTS_VERSION = 2
 """The format and meaning of a sweep's per-fault results. It is part of every
 fingerprint, so chunks made by older code are refused rather than reused: bump it in
 any change that alters what ``per_fault`` returns for the same settings (a new metric,
-another buffer, a fixed bug), and not for a change that leaves results bit-identical."""
+another buffer, a fixed bug), and not for a change that leaves results bit-identical.
+A change to the safe-adaptation strategies alone bumps
+:data:`~jaxtransfer.experiments.strategies.STRATEGIES_VERSION` instead."""
 
 COMMON_FIELDS = (
     "system",
@@ -171,10 +173,16 @@ class SweepConfig:
 
     def fingerprint(self) -> str:
         """A hash of everything that determines the per-fault results: the common
-        fields, the controller's own options and :data:`RESULTS_VERSION`."""
-        names = (*COMMON_FIELDS, *get_controller(self.controller).options)
-        fields = {name: getattr(self, name) for name in names}
+        fields, the controller's own options, :data:`RESULTS_VERSION` and, for a sweep
+        that runs strategies, :data:`~jaxtransfer.experiments.strategies.
+        STRATEGIES_VERSION`."""
+        from jaxtransfer.experiments import strategies
+
+        options = get_controller(self.controller).options
+        fields = {name: getattr(self, name) for name in (*COMMON_FIELDS, *options)}
         fields["results_version"] = RESULTS_VERSION
+        if "strategy" in options and strategies.chosen(self):
+            fields["strategies_version"] = strategies.STRATEGIES_VERSION
         digest = hashlib.sha256(json.dumps(fields, sort_keys=True).encode())
         return digest.hexdigest()[:16]
 

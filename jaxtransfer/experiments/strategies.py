@@ -46,6 +46,15 @@ CANDIDATES = ("plain", "executed", "nonlinear", "ce", "refined")
 """The candidates a sweep can evaluate; ``selected`` chooses among those chosen with
 it (all of them with ``--strategy all``)."""
 STRATEGIES = (*CANDIDATES, "selected")
+STREAMS = {"forecast_states": 200, "bootstrap": 201}
+"""The strategies' own key streams, ``fold_in(key(seed), stream)``: apart from the
+faults' (``FAMILIES.index``), the buffer states' (1), the noise keys' (``100 + s``)
+and PPO's (0-4). The bootstrap of fault ``i`` draws from ``fold_in(bootstrap, i)``."""
+STRATEGIES_VERSION = 1
+"""Enters the fingerprint of sweeps that run strategies (only theirs): bump it when a
+change alters what the strategies compute. 1: their own :data:`STREAMS` (before, the
+forecast states drew from stream 2 and fault ``i``'s bootstrap from
+``fold_in(key(seed), i)``, keys other streams use)."""
 
 
 def make_executed_policy(source_policy: AnyPolicy, limit: float) -> Callable:
@@ -312,7 +321,7 @@ def forecast_states(env: Env, count: int, seed: int) -> jax.Array:
     """``(count, n)`` fresh initial states for forecasts, from their own stream (apart
     from the evaluation and buffer states). Their noise keys are ``"forecast"``'s
     (:func:`~jaxtransfer.rollout.noise_keys`)."""
-    key = jax.random.fold_in(jax.random.key(seed), 2)
+    key = jax.random.fold_in(jax.random.key(seed), STREAMS["forecast_states"])
     return sample_initial_states(env, key, (count,))
 
 
@@ -484,7 +493,8 @@ def for_lqr(env, config, context, fault, index, adaptation, K_ce, realised):
         ),
     }
     candidates = {name: builders[name]() for name in names if name != "selected"}
-    key = jax.random.fold_in(jax.random.key(config.seed), index)
+    key = jax.random.fold_in(jax.random.key(config.seed), STREAMS["bootstrap"])
+    key = jax.random.fold_in(key, index)
     out = run_strategies(
         env,
         fault,
