@@ -19,7 +19,8 @@ def load() -> float:
 def host_reference() -> dict:
     """Seconds of two fixed single-thread workloads that run no library code (median
     of 3), so that a slow host tells itself apart from a slow library: the same
-    machine type ran 5-7x slower on some days, with a normal load average."""
+    machine type ran 5-7x slower on some days, with a normal load average. Also
+    :func:`two_process_speed`, what the host's second core adds."""
     import numpy as np
     import scipy.linalg
 
@@ -47,13 +48,80 @@ def host_reference() -> dict:
         "work": "a 1e6-step Python loop; 200 SciPy CAREs of a 2-state system",
         "python_loop_s": median_s(python_loop),
         "scipy_care_s": median_s(care),
+        "two_processes": two_process_speed(),
+    }
+
+
+def _workload(kind: str) -> float:
+    """Median seconds of 3 repeats of a fixed single-thread workload: ``"matmul"``,
+    200 float32 256x256 NumPy matmuls (SIMD-bound, in cache; one BLAS thread under
+    ``OPENBLAS_NUM_THREADS=1``), or ``"copy"``, 10 copies of 64 MiB (memory-bound)."""
+    import numpy as np
+
+    if kind == "matmul":
+        a0 = np.random.default_rng(0).standard_normal((256, 256)).astype(np.float32)
+
+        def work():
+            a = a0
+            for _ in range(200):
+                a = a @ a0
+                a /= np.abs(a).max()
+
+    else:
+        source, target = np.ones(1 << 24, np.float32), np.empty(1 << 24, np.float32)
+
+        def work():
+            for _ in range(10):
+                np.copyto(target, source)
+
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        work()
+        times.append(time.perf_counter() - start)
+    return sorted(times)[1]
+
+
+def two_process_speed() -> dict:
+    """How fast each of two processes runs a :func:`_workload` at once, against one
+    alone: about 1 where the host's two cores work apart, about 0.5 where they share
+    what the workload needs (one physical core for the matmuls, as two hyperthreads
+    do; the memory bandwidth for the copies), which bounds what ``--workers 2`` can
+    gain."""
+    env = os.environ | {"OPENBLAS_NUM_THREADS": "1"}
+
+    def run(kind):
+        code = (
+            f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+            f"from _common import _workload; print(_workload({kind!r}))"
+        )
+        return subprocess.Popen(
+            [sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, text=True
+        )
+
+    def alone_and_together(kind):
+        alone = float(run(kind).communicate()[0])
+        pair = [run(kind), run(kind)]
+        return alone, max(float(p.communicate()[0]) for p in pair)
+
+    alone, together = alone_and_together("matmul")
+    copy_alone, copy_together = alone_and_together("copy")
+    return {
+        "work": "per process, the median of 3: 200 float32 256x256 NumPy matmuls (one "
+        "BLAS thread), and 10 copies of 64 MiB; one process alone, then two at once",
+        "alone_s": round(alone, 4),
+        "together_s": round(together, 4),
+        "speed_each": round(alone / together, 2),
+        "copy_alone_s": round(copy_alone, 4),
+        "copy_together_s": round(copy_together, 4),
+        "copy_speed_each": round(copy_alone / copy_together, 2),
     }
 
 
 def provenance(argv: list[str] | None = None) -> dict:
     """Command, commit, machine (``jaxtransfer._io.machine``), where the library was
     imported from (``PYTHONPATH`` may point at another checkout), the host's
-    :func:`host_reference` timings and the load now."""
+    :func:`host_reference` timings, the load and the time now."""
     import jaxtransfer
     from jaxtransfer._io import git_commit, machine
 
@@ -66,12 +134,16 @@ def provenance(argv: list[str] | None = None) -> dict:
         "host_reference": host_reference(),
         "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
         "load_start": list(os.getloadavg()),
+        "started_unix_s": round(time.time(), 1),
     }
 
 
 def finish(result: dict) -> dict:
-    """Adds the load at the end and whether any figure was measured loaded."""
+    """Adds the load at the end, whether any figure was measured loaded, and the
+    benchmark's whole wall time (``wall_s``, from :func:`provenance`)."""
     result["load_end"] = list(os.getloadavg())
+    if "started_unix_s" in result:
+        result["wall_s"] = round(time.time() - result["started_unix_s"], 1)
     result["loaded_anywhere"] = (
         max(result["load_start"][0], result["load_end"][0]) > LOADED
     )

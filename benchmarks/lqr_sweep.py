@@ -33,17 +33,24 @@ fit of ``P_t``, the estimated fault, both transforms, two CARE designs, 5 polici
 
 ``--skip`` leaves sections out, ``--systems`` systems (the devices run takes the spring
 and the memory run the cart-pole where they are listed, else the first and the last
-system). ``benchmarks/smoke.sh`` runs it at tiny sizes (a check, not figures).
+system). ``run_all.sh`` runs the workers section alone, into its own
+``lqr_sweep_workers.json``, so that it can be rerun alone. ``benchmarks/smoke.sh`` runs
+it at tiny sizes (a check, not figures).
 
 The load average is recorded before and after every timing; a figure with either
 above 1.5 is marked ``loaded``. ``OPENBLAS_NUM_THREADS=1`` unless set.
 
-    python benchmarks/lqr_sweep.py --faults 4096 --out results/benchmarks/lqr_sweep.json
+    python benchmarks/lqr_sweep.py --faults 4096 --skip workers \
+        --out results/benchmarks/lqr_sweep.json
+    python benchmarks/lqr_sweep.py --faults 4096 \
+        --skip library,stages,devices,scaling,memory,strategies \
+        --out results/benchmarks/lqr_sweep_workers.json
 """
 
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -346,26 +353,51 @@ def stage_profiles(args) -> dict:
     return out
 
 
+def chunk_time(out: Path, systems, count: int) -> dict:
+    """What the runs' chunks took: ``chunk_compute_s``, the compute seconds every
+    chunk file records (the first chunk of each pair in each process includes loading
+    its program), summed over systems and processes, and ``per_process_chunks_s``,
+    that over ``count``; the rest of a run's wall time is outside the chunks (imports,
+    tracing, contexts, the gather, the figures, waiting for the other worker)."""
+    total = sum(
+        json.loads((out / name / "lqr" / "summary.json").read_text())[
+            "chunk_compute_s"
+        ]["total"]
+        for name in systems
+    )
+    return {
+        "chunk_compute_s": round(total, 2),
+        "per_process_chunks_s": round(total / count, 2),
+    }
+
+
 def workers(args, tmp: Path, env: dict) -> dict:
     """Target 6: ``--workers 2`` against ``--workers 1``, both from a filled cache.
 
     One worker is the CLI's own process, whose XLA runs its intra-op threads on every
     core; ``workers_1_one_thread`` is that process held to one XLA thread (the flags
-    each ``--workers`` process gets), the like-for-like reference for two workers."""
+    each ``--workers`` process gets), the like-for-like reference for two workers, and
+    ``workers_1_one_core`` the same pinned to core 0 (``taskset``), which shows how
+    much of a second core the flags still leave it."""
     from jaxtransfer.sweep_command import WORKER_XLA_FLAGS
 
     env = env | {"JAXTRANSFER_CACHE_DIR": str(tmp / "compile_cache")}
     one_thread = env | {"XLA_FLAGS": WORKER_XLA_FLAGS}
     chunk = str(args.workers_chunk)
     result = {}
+    one_core = ["taskset", "-c", "0"] if shutil.which("taskset") else None
     runs = (
-        ("fill", 2, env),
-        ("fill_one_process", 1, env),
-        ("workers_1", 1, env),
-        ("workers_1_one_thread", 1, one_thread),
-        ("workers_2", 2, env),
+        ("fill", 2, env, []),
+        ("fill_one_process", 1, env, []),
+        ("workers_1", 1, env, []),
+        ("workers_1_one_thread", 1, one_thread, []),
+        ("workers_1_one_core", 1, one_thread, one_core),
+        ("workers_2", 2, env, []),
     )
-    for label, count, label_env in runs:
+    for label, count, label_env, prefix in runs:
+        if prefix is None:
+            result[label] = "taskset not found"
+            continue
         command = sweep_command(
             tmp / label,
             args.faults,
@@ -375,7 +407,9 @@ def workers(args, tmp: Path, env: dict) -> dict:
             "--workers",
             str(count),
         )
-        result[label] = run_process(command, label_env)
+        result[label] = run_process([*prefix, *command], label_env) | chunk_time(
+            tmp / label, args.systems, count
+        )
     # The fills only fill the cache, once per set of XLA flags (part of its key): the
     # workers' flags, which are also the one-thread run's, and the default ones.
     del result["fill"], result["fill_one_process"]
@@ -389,6 +423,10 @@ def workers(args, tmp: Path, env: dict) -> dict:
     result["speedup_over_one_thread"] = round(
         result["workers_1_one_thread"]["s"] / result["workers_2"]["s"], 2
     )
+    if isinstance(result["workers_1_one_core"], dict):
+        result["speedup_over_one_core"] = round(
+            result["workers_1_one_core"]["s"] / result["workers_2"]["s"], 2
+        )
     result["command"] = (
         f"jaxtransfer sweep --system {','.join(args.systems)} --controller lqr "
         f"--faults {args.faults} --strategy none --chunk-size {chunk} --workers N "
@@ -474,6 +512,20 @@ def memory(args, tmp: Path, env: dict) -> dict:
     }
 
 
+def numpy_ratios(library: dict, numpy: dict) -> dict:
+    """Target 4: both NumPy baselines' times over the library's cold, cached, warm."""
+    loop = numpy["per_fault_loop"]["extrapolated_s"]
+    runs = ("cold", "cached", "warm")
+    return {
+        "ratios_numpy_batched_over_library": {
+            k: round(numpy["batched"]["s"] / library[k]["s"], 2) for k in runs
+        },
+        "ratios_per_fault_loop_over_library": {
+            k: round(loop / library[k]["s"], 1) for k in runs
+        },
+    }
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--faults", type=int, default=4096)
@@ -513,7 +565,8 @@ def main():
     parser.add_argument(
         "--skip",
         default="",
-        help="comma-separated sections to skip: stages, workers, devices, scaling, memory, "
+        help="comma-separated sections to skip: library (the end-to-end runs), numpy "
+        "(its baselines; needs library), stages, workers, devices, scaling, memory, "
         "strategies",
     )
     parser.add_argument(
@@ -521,33 +574,28 @@ def main():
     )
     args = parser.parse_args()
     args.systems = tuple(args.systems.split(","))
-    skip = set(args.skip.split(","))
+    skip = set(args.skip.split(",")) - {""}
+    sections = ("library", "numpy", "stages", "workers", "devices", "scaling", "memory",
+                "strategies")  # fmt: skip
+    if skip - set(sections):
+        parser.error(f"--skip takes sections from {sections}, got {sorted(skip)}")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     env = dict(os.environ)
     result = provenance() | {
         "faults": args.faults,
+        "systems": ",".join(args.systems),
         "family": "diagonal",
         "preset": "clean",
     }
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        result["library"] = end_to_end(args, tmp, env)
-        print("library", json.dumps(result["library"]), flush=True)
-        result["numpy"] = numpy_baselines(args, tmp, env, tmp / "cold")
-        batched = result["numpy"]["batched"]["s"]
-        result["ratios_numpy_batched_over_library"] = {
-            k: round(batched / result["library"][k]["s"], 2)
-            for k in ("cold", "cached", "warm")
-        }
-        result["ratios_per_fault_loop_over_library"] = {
-            k: round(
-                result["numpy"]["per_fault_loop"]["extrapolated_s"]
-                / result["library"][k]["s"],
-                1,
-            )
-            for k in ("cold", "cached", "warm")
-        }
-        print("ratios", result["ratios_numpy_batched_over_library"], flush=True)
+        if "library" not in skip:
+            result["library"] = end_to_end(args, tmp, env)
+            print("library", json.dumps(result["library"]), flush=True)
+        if not {"library", "numpy"} & skip:
+            result["numpy"] = numpy_baselines(args, tmp, env, tmp / "cold")
+            result |= numpy_ratios(result["library"], result["numpy"])
+            print("ratios", result["ratios_numpy_batched_over_library"], flush=True)
         if "stages" not in skip:
             result["stages"] = stage_profiles(args)
         if "workers" not in skip:

@@ -19,7 +19,8 @@ with the authors' SB3 settings (``sb3_config``) on a reduced budget, in one proc
   reported. ``"not installed"`` without brax. Against each brax setting ours runs
   with the same ``num_envs`` (``PPOConfig.num_envs``: ``n_steps / num_envs`` steps of
   each env per update, the same transitions per update), one seed, in
-  ``ours_num_envs`` (issue 11, target 9: ours / brax >= 1.5 at 1 and 50 envs).
+  ``ours_num_envs`` (issue 11, target 9: ours / brax >= 1.5 at 1 and 50 envs), each
+  with its ``update_breakdown`` (below), what bounds the ratio.
 
 It also counts the FLOPs of our PPO update (XLA ``cost_analysis`` of one SGD step,
 one environment step and the GAE pass, which count loop bodies once, so the pieces
@@ -141,16 +142,18 @@ def _sgd_step(config):
 
 
 def _rollout_carry(config, params):
-    """A fresh :class:`RolloutCarry` for one environment step of ``make_train``."""
+    """A fresh :class:`RolloutCarry` for one environment step of ``make_train``
+    (states, episode steps and running returns ``(num_envs,)``-batched if > 1)."""
     n = config.env.system.state_dim
+    shape = (config.num_envs,) if config.num_envs > 1 else ()
     stats = EpisodeStats(
         returns=jnp.zeros((EPISODE_WINDOW,), jnp.float32),
         count=jnp.zeros((), jnp.int32),
-        current=jnp.zeros((), jnp.float32),
+        current=jnp.zeros(shape, jnp.float32),
     )
-    state = reset(config.env, jnp.zeros(n, jnp.float32))
+    state = reset(config.env, jnp.zeros((*shape, n), jnp.float32))
     return RolloutCarry(
-        params, state, jnp.zeros((), jnp.int32), stats, jax.random.key(0)
+        params, state, jnp.zeros(shape, jnp.int32), stats, jax.random.key(0)
     )
 
 
@@ -172,7 +175,7 @@ def update_flops(config) -> dict:
     )
     env_step = make_env_step(config, networks, no_fault(n))
     act = jax.jit(env_step).lower(_rollout_carry(config, params), None)
-    obs = jnp.zeros((config.n_steps, n), jnp.float32)
+    obs = jnp.zeros((config.rollout_size, n), jnp.float32)
     gae = jax.jit(lambda p, o: (networks.value(p, o), networks.value(p, o + 1.0)))
     flops_sgd = _flops(sgd.compile())
     flops_act = _flops(act.compile())
@@ -184,7 +187,7 @@ def update_flops(config) -> dict:
     sizes = (n, *config.hidden_sizes)
     hidden = sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
     actor, critic = hidden + 2 * sizes[-1] * m, hidden + 2 * sizes[-1]
-    by_hand = config.n_steps * (
+    by_hand = config.rollout_size * (
         actor + 2 * critic + 3 * config.n_epochs * (actor + critic)
     )
     return {
@@ -204,9 +207,10 @@ def update_breakdown(config, ours: list[dict], repeats: int, flops: dict) -> lis
 
     ``make_train`` is timed again with ``n_epochs = 1``: the difference from the full
     run over ``n_epochs - 1`` is one epoch of minibatch SGD (its shuffle included),
-    and what is left of an update is the rollout, GAE and bookkeeping. The SGD steps
-    are also timed alone (one ``lax.scan`` over ``n_epochs * num_minibatches`` steps
-    on a fixed batch), for their FLOP rate.
+    and what is left of an update is the rollout, GAE and bookkeeping (a difference
+    of two timings: noisy). The SGD steps are also timed alone (``sgd_alone_ms``: one
+    ``lax.scan`` over the update's ``n_epochs * num_minibatches`` steps on a fixed
+    batch), a direct figure, and for their FLOP rate.
     """
     networks, tx, sgd_step = (
         config_networks(config),
@@ -241,6 +245,8 @@ def update_breakdown(config, ours: list[dict], repeats: int, flops: dict) -> lis
                 "sgd_ms": round(1e3 * sgd_s, 2),
                 "rollout_gae_rest_ms": round(1e3 * (full - sgd_s), 2),
                 "sgd_share": round(sgd_s / full, 3),
+                "grad_steps": grad_steps,
+                "sgd_alone_ms": round(1e3 * alone_s, 2),
                 "sgd_alone_ms_per_grad_step": round(1e3 * alone_s / grad_steps, 4),
                 "sgd_alone_gflops": round(
                     seeds * grad_steps * flops["xla_sgd_step"] / alone_s / 1e9, 2
@@ -490,7 +496,11 @@ def main(argv=None) -> int:
         wide = dataclasses.replace(
             config, n_steps=config.rollout_size // envs, num_envs=envs
         )
-        ours_envs.append(time_ours(wide, 1, args.repeats) | {"num_envs": envs})
+        mine = time_ours(wide, 1, args.repeats) | {"num_envs": envs}
+        (mine["update_breakdown"],) = update_breakdown(
+            wide, [mine], args.repeats, update_flops(wide)
+        )
+        ours_envs.append(mine)
         brax.append(time_brax(wide, envs, args.repeats))
     probes = {}
     if not args.no_probes:

@@ -31,9 +31,11 @@ differs, and how:
   with the biased std; ours is SB3's (one loss, global-norm clip, Adam eps 1e-5).
 
 Each library's trainer is jitted whole: compile timed apart, then the median of
-``--repeats`` warm calls; env-steps/s counts training steps only. The final return
-is each library's own evaluation of its final policy (rejax: the mean return of 128
-episodes of its policy; ours: the deterministic policy on 128 episodes).
+``--repeats`` warm calls; env-steps/s counts training steps only. The final return is
+each library's own evaluation of its final policy (rejax: the mean return of 128
+episodes of its policy; ours: the deterministic policy on 128 episodes). What bounds
+the ratio: our update's time split into SGD and the rest (rollout, GAE, bookkeeping)
+by ``ppo_peers.py``'s ``update_breakdown``, against rejax's whole update.
 
     python benchmarks/ppo_rejax.py --out results/benchmarks/ppo_rejax.json
 """
@@ -62,6 +64,7 @@ from jaxtransfer.rollout import episode_returns
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import LOADED, finish, provenance  # noqa: E402
+from ppo_peers import time_ours, update_breakdown, update_flops  # noqa: E402
 
 NAME = "cartpole_v1"
 SETTINGS = {  # the issue's CartPole config (both libraries)
@@ -211,6 +214,16 @@ def run_ours(settings: dict, repeats: int, seed: int = 0) -> dict:
     }
 
 
+def breakdown(settings: dict, repeats: int) -> dict:
+    """Where our update's time goes on these settings: ``ppo_peers.update_breakdown``
+    (SGD against rollout, GAE and the rest) of one seed, with ``rollout_size``, the
+    transitions of an update."""
+    config = our_config(settings)
+    seed = time_ours(config, 1, repeats)
+    (row,) = update_breakdown(config, [seed], repeats, update_flops(config))
+    return row | {"rollout_size": config.rollout_size}
+
+
 class OurCartPoleGymnax:
     """``cartpole_v1`` as a gymnax-0.0.9 ``Environment`` (rejax's interface)."""
 
@@ -313,6 +326,7 @@ def main(argv=None) -> int:
     rows = {}
     for label, settings in configs.items():
         ours = run_ours(settings, args.repeats)
+        ours["update_breakdown"] = breakdown(settings, args.repeats)
         same_env = run_rejax(settings, args.repeats, NAME)
         own_env = run_rejax(settings, args.repeats, "CartPole-v1")
         row = {"settings": settings, "ours": ours, "rejax_same_env": same_env,

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Every benchmark figure of results/benchmarks.md, one after the other (they share the
 # machine's cores, so never run two at once, and run on a quiet machine: figures taken
-# above a load average of 1.5 are marked "loaded"), then the summary. About 2 hours on
-# the 2-core development machine, most of it lqr_sweep.py (~25 min), mpc_numpy.py and
-# ppo_sb3.py (SB3 trained on the paper's full budgets, ~45 min). Needs the extras:
+# above a load average of 1.5 are marked "loaded"), then the summary. About 4 hours on
+# the 2-core development machine, most of it lqr_sweep.py (~70 min), mpc_numpy.py and
+# ppo_sb3.py (SB3 trained on the paper's full budgets, ~45 min); each JSON records its
+# own wall_s. Needs the extras:
 #   .venv/bin/pip install -e ".[bench,brax,peers]"
 # (without them the SB3, brax and rejax columns say "not installed").
 # benchmarks/rollout_ceiling.py is kept for reference (jaxtransfer/_linalg.py cites it)
@@ -20,8 +21,11 @@ $PY benchmarks/trig_variants.py --out $OUT/trig_variants.json
 # The issue's NumPy reference (the spring, paper preset, 4096 rotation faults).
 $PY benchmarks/numpy_sweep.py --system spring_mass --family rotation_scale_random \
     --faults 4096 --preset paper --out $OUT/numpy_sweep.json
-# Targets 2-4 and 6, scaling and memory of the LQR sweep.
-$PY benchmarks/lqr_sweep.py --faults 4096 --out $OUT/lqr_sweep.json
+# Targets 2-4, scaling, memory and issue 12's cost of the LQR sweep; then target 6 (the
+# workers section) alone, so that it can be rerun alone.
+$PY benchmarks/lqr_sweep.py --faults 4096 --skip workers --out $OUT/lqr_sweep.json
+$PY benchmarks/lqr_sweep.py --faults 4096 \
+    --skip library,stages,devices,scaling,memory,strategies --out $OUT/lqr_sweep_workers.json
 # What bounds targets 2-3: context, tracing and XLA compile of one chunk, per system.
 $PY benchmarks/compile_profile.py --faults 256 --out $OUT/compile_profile.json
 # Target 5, and MPC against the per-fault finite-difference loop.

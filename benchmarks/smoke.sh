@@ -16,7 +16,9 @@ $PY benchmarks/numpy_sweep.py --system spring_mass --family rotation_scale_rando
     --faults 64 --preset paper --loop-faults 2 --out $OUT/numpy_sweep.json
 $PY benchmarks/lqr_sweep.py --faults 64 --systems temperature,spring_mass --loop-faults 2 \
     --repeats 1 --workers-chunk 16 --devices-chunk 32 --scaling-faults 32 64 \
-    --episode-scales 1 2 --memory-chunks 16 64 --out $OUT/lqr_sweep.json
+    --episode-scales 1 2 --memory-chunks 16 64 --skip workers --out $OUT/lqr_sweep.json
+$PY benchmarks/lqr_sweep.py --faults 64 --systems temperature,spring_mass --workers-chunk 16 \
+    --skip library,stages,devices,scaling,memory,strategies --out $OUT/lqr_sweep_workers.json
 $PY benchmarks/compile_profile.py --systems temperature --strategies none --faults 8 \
     --out $OUT/compile_profile.json
 $PY benchmarks/mpc_numpy.py --faults 4 --loop-faults 1 --repeats 1 --out $OUT/mpc_numpy.json

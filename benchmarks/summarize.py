@@ -68,7 +68,11 @@ def machine_text(result: dict) -> str:
     machine = result.get("machine")
     if isinstance(machine, dict):
         devices = ", ".join(machine.get("devices", [])) or "?"
-        return f"{machine.get('cpu_count', '?')} cores, {devices}, jax {machine.get('jax', '?')}"
+        model = f"{machine['processor']}, " if machine.get("processor") else ""
+        return (
+            f"{model}{machine.get('cpu_count', '?')} cores, {devices}, "
+            f"jax {machine.get('jax', '?')}"
+        )
     return str(machine) if machine else "machine not recorded"
 
 
@@ -95,9 +99,25 @@ def host_text(result: dict) -> str:
     host = result.get("host_reference")
     if not isinstance(host, dict):
         return "host reference not recorded"
-    return (
+    text = (
         f"host reference: Python loop {host['python_loop_s']} s, "
         f"SciPy CAREs {host['scipy_care_s']} s"
+    )
+    if "two_processes" in host:
+        text += f", {_two_processes(host)}"
+    return text
+
+
+def _two_processes(host: dict) -> str:
+    pair = host["two_processes"]
+    copies = (
+        f", {pair['copy_speed_each']}x (64 MiB copies)"
+        if "copy_speed_each" in pair
+        else ""
+    )
+    return (
+        f"two processes at once each at {pair['speed_each']}x the speed of one alone "
+        f"(NumPy matmuls){copies}"
     )
 
 
@@ -215,8 +235,17 @@ def _lqr(results):
 
 
 def _systems(lqr) -> str:
+    if isinstance(lqr.get("systems"), str):  # older files keep a dict there
+        return lqr["systems"]
     systems = (lqr.get("library", {}).get("command", "").split("--system ") + [""])[1]
     return systems.split(" ")[0] or "?"
+
+
+def _workers(results) -> dict:
+    """The JSON with the workers section: ``lqr_sweep_workers.json`` (the section run
+    alone, as ``run_all.sh`` does) where there is one, else ``lqr_sweep.json``."""
+    alone = results("lqr_sweep_workers")
+    return alone if alone is not None else _lqr(results)
 
 
 def _size(lqr) -> str:
@@ -315,9 +344,9 @@ def target_mpc(results):
 
 
 def target_cores(results):
-    lqr = _lqr(results)
+    lqr = _workers(results)
     workers = lqr["workers"]
-    devices = lqr.get("devices", {})
+    devices = _lqr(results).get("devices", {})
     d1, d2 = devices.get("devices_1"), devices.get("devices_2")
     if isinstance(d1, dict) and isinstance(d2, dict):
         dev = f"{round(d1['s'] / d2['s'], 2)}x ({seconds(d2)} vs {seconds(d1)})"
@@ -334,11 +363,37 @@ def target_cores(results):
         f"{_size(lqr)}: `--workers 2` ({seconds(workers['workers_2'])}) {reference}"
         f"over the default one process {workers['speedup']}x ({seconds(workers['workers_1'])}"
         f"{_cores(workers['workers_1'])}, XLA's default intra-op threads); arrays "
-        f"identical: {workers['arrays_identical']}; `--devices 2` at chunk "
-        f"{devices.get('chunk_size', '?')}: {dev} {stamp(lqr)}"
+        f"identical: {workers['arrays_identical']} {stamp(lqr)}; `--devices 2` at "
+        f"chunk {devices.get('chunk_size', '?')}: {dev} {stamp(_lqr(results))}"
     )
     speedup = workers["speedup_over_one_thread"] if one_thread else None
-    return measured, _lqr_verdict(lqr, met(speedup, 1.6))
+    verdict = met(speedup, 1.6)
+    if verdict == "not met" and "chunk_compute_s" in workers["workers_2"]:
+        host = lqr.get("host_reference", {})
+        pair = f"; this host: {_two_processes(host)}" if "two_processes" in host else ""
+        verdict += f" ({_workers_bound(workers)}{pair})"
+    return measured, _lqr_verdict(lqr, verdict)
+
+
+def _workers_bound(workers: dict) -> str:
+    """Chunk compute against the rest of the wall time, per run of the workers."""
+    parts = []
+    for label, name in (
+        ("workers_1", "one process"),
+        ("workers_1_one_thread", "one thread"),
+        ("workers_1_one_core", "one thread pinned to one core"),
+        ("workers_2", "two workers"),
+    ):
+        fig = workers.get(label)
+        if not isinstance(fig, dict):
+            continue
+        outside = fig["s"] - fig["per_process_chunks_s"]
+        parts.append(
+            f"{name}: chunks {fig['chunk_compute_s']} s of compute in all, "
+            f"{fig['per_process_chunks_s']} s a process, {outside:.1f} s of its "
+            f"{fig['s']} s outside them, {fig['cores']} cores"
+        )
+    return "; ".join(parts)
 
 
 def _cores(fig: dict) -> str:
@@ -420,7 +475,40 @@ def target_brax(results):
     verdict = met(worst, 1.5)
     if None in wanted:
         verdict += " (needs both 1 and 50 envs: `--brax-envs 1 50`)"
+    elif verdict == "not met":
+        verdict += f" ({_brax_bound(peers)})"
     return f"{peers['system']}: {cells} ({load}) {stamp(peers)}", verdict
+
+
+def _update_cut(cut: dict, peer: str, peer_ms: float) -> str:
+    """Our update against a peer's (``ppo_peers.update_breakdown``): with our SGD
+    steps as they are and a rollout that cost nothing, the ratio is at most
+    ``peer_ms / sgd_alone_ms``."""
+    sgd = cut["sgd_alone_ms"]
+    return (
+        f"our update {cut['update_ms']} ms, its {cut['grad_steps']} SGD steps "
+        f"{sgd} ms alone ({cut['sgd_alone_gflops']} GFLOP/s; {cut['sgd_share']:.0%} "
+        f"of the update by difference), {peer}'s whole update {peer_ms:.1f} ms: at "
+        f"most {peer_ms / sgd:.2f}x with our SGD and a free rollout"
+    )
+
+
+def _brax_bound(peers) -> str:
+    """Our update's SGD share against brax's whole update, per ``num_envs``."""
+    brax = {b["num_envs"]: b for b in peers["brax"] if isinstance(b, dict)}
+    parts = []
+    for mine in peers["ours_num_envs"]:
+        cut = mine.get("update_breakdown", {})
+        if "sgd_alone_ms" not in cut or mine["num_envs"] not in brax:
+            continue
+        brax_ms = (
+            1e3 * peers["config"]["n_steps"] / brax[mine["num_envs"]]["env_steps_per_s"]
+        )
+        parts.append(f"{mine['num_envs']} env(s): {_update_cut(cut, 'brax', brax_ms)}")
+    if not parts:
+        return "no update breakdown at these envs: rerun ppo_peers.py"
+    matmul = peers["matmul_512"]["gflops"]
+    return "; ".join(parts) + f"; a 512^2 matmul here: {matmul:.1f} GFLOP/s"
 
 
 def target_rejax(results):
@@ -443,7 +531,16 @@ def target_rejax(results):
             cells.append(f"rejax ({key}): {peer}")
     verdict = met(row.get("ratio_warm_same_env"), 1.5)
     if verdict != NOT_MEASURED:
-        verdict += " (like for like: rejax on the same env, warm)"
+        verdict += " (like for like: rejax on the same env, warm"
+        cut, peer = ours.get("update_breakdown", {}), row.get("rejax_same_env")
+        if (
+            verdict.startswith("not met")
+            and "sgd_alone_ms" in cut
+            and isinstance(peer, dict)
+        ):
+            peer_ms = 1e3 * cut["rollout_size"] / peer["env_steps_per_s"]
+            verdict += f"; {_update_cut(cut, 'rejax', peer_ms)}"
+        verdict += ")"
     return "; ".join(cells) + f" {stamp(rejax)}", verdict
 
 
@@ -608,6 +705,30 @@ def compile_section(result: dict) -> list[str]:
     return [*lines, ""]
 
 
+def _workers_line(w: dict) -> str:
+    def run(label):
+        fig = w.get(label)
+        return seconds(fig) + _cores(fig) if isinstance(fig, dict) else NOT_MEASURED
+
+    return (
+        f"Workers (`{w['command']}`): 1: {run('workers_1')}; 1 held to one XLA "
+        f"thread: {run('workers_1_one_thread')}; that pinned to one core: "
+        f"{run('workers_1_one_core')}; 2: {run('workers_2')}, {w['speedup']}x over the "
+        f"first; arrays identical: {w['arrays_identical']}."
+    )
+
+
+def workers_section(result: dict) -> list[str]:
+    return [
+        "## Both cores: the LQR sweep's workers (`lqr_sweep.py`, workers section alone)",
+        "",
+        provenance(result),
+        "",
+        _workers_line(result["workers"]),
+        "",
+    ]
+
+
 def lqr_section(lqr: dict) -> list[str]:
     lib = lqr["library"]
     lines = [
@@ -664,15 +785,7 @@ def lqr_section(lqr: dict) -> list[str]:
             )
         lines.append("")
     if "workers" in lqr:
-        w = lqr["workers"]
-        lines += [
-            f"Workers (`{w['command']}`): 1: {seconds(w['workers_1'])}"
-            f"{_cores(w['workers_1'])}; 1 held to one XLA thread: "
-            f"{seconds(w.get('workers_1_one_thread', NOT_MEASURED))}; 2: "
-            f"{seconds(w['workers_2'])}{_cores(w['workers_2'])}, {w['speedup']}x over "
-            f"the first; arrays identical: {w['arrays_identical']}.",
-            "",
-        ]
+        lines += [_workers_line(lqr["workers"]), ""]
     if "devices" in lqr:
         d = lqr["devices"]
         cells = ", ".join(
@@ -823,6 +936,7 @@ def reproduce_section() -> list[str]:
 SECTIONS = (
     ("soa_rollout", soa_section),
     ("lqr_sweep", lqr_section),
+    ("lqr_sweep_workers", workers_section),
     ("compile_profile", compile_section),
     ("numpy_sweep", numpy_sweep_section),
     ("mpc_numpy", mpc_numpy_section),
@@ -849,13 +963,13 @@ def render(folder: Path) -> str:
     for name, section in SECTIONS:
         result = results(name)
         if result is None:
-            lines += [f"## `{name}.py`", "", f"{NOT_MEASURED} (no `{name}.json`).", ""]
+            lines += [f"## `{name}.json`", "", f"{NOT_MEASURED} (no such file).", ""]
             continue
         try:
             lines += section(result)
         except KeyError as error:
             lines += [
-                f"## `{name}.py`",
+                f"## `{name}.json`",
                 "",
                 f"{NOT_MEASURED}: `{name}.json` ({provenance(result)}) lacks {error}; "
                 "it was written by an older version of the script: rerun it.",

@@ -17,8 +17,9 @@ from jaxtransfer import plugins, tasks
 SWEEP_LISTS = {"system": "systems", "controller": "controllers"}
 """SweepConfig fields that the command line takes as comma-separated lists."""
 WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-"""XLA flags of each ``--workers`` process: one thread each, so N workers share N
-cores without oversubscribing them."""
+"""XLA flags of each ``--workers`` process: one intra-op thread each, so that N
+workers share N cores (XLA still takes some of a second core: a process with these
+flags ran its chunks 1.4x faster unpinned than pinned to one core, docs/benchmarks.md)."""
 SWEEP_FILES = ("arrays.npz", "faults.csv", "summary.json")
 """What a sweep writes per system and controller (beside its ``chunks/``)."""
 TOP_FILES = (
