@@ -512,6 +512,12 @@ def memory(args, tmp: Path, env: dict) -> dict:
     }
 
 
+SECTIONS = (
+    "library", "numpy", "stages", "workers", "devices", "scaling", "memory", "strategies"
+)  # fmt: skip
+"""What ``--skip`` can leave out, in the order they run."""
+
+
 def numpy_ratios(library: dict, numpy: dict) -> dict:
     """Target 4: both NumPy baselines' times over the library's cold, cached, warm."""
     loop = numpy["per_fault_loop"]["extrapolated_s"]
@@ -565,9 +571,8 @@ def main():
     parser.add_argument(
         "--skip",
         default="",
-        help="comma-separated sections to skip: library (the end-to-end runs), numpy "
-        "(its baselines; needs library), stages, workers, devices, scaling, memory, "
-        "strategies",
+        help=f"comma-separated sections to skip, of {', '.join(SECTIONS)}; the NumPy "
+        "baselines run only with the library's end-to-end runs",
     )
     parser.add_argument(
         "--out", type=Path, default=Path("results/benchmarks/lqr_sweep.json")
@@ -575,10 +580,8 @@ def main():
     args = parser.parse_args()
     args.systems = tuple(args.systems.split(","))
     skip = set(args.skip.split(",")) - {""}
-    sections = ("library", "numpy", "stages", "workers", "devices", "scaling", "memory",
-                "strategies")  # fmt: skip
-    if skip - set(sections):
-        parser.error(f"--skip takes sections from {sections}, got {sorted(skip)}")
+    if unknown := sorted(skip - set(SECTIONS)):
+        parser.error(f"--skip takes sections from {SECTIONS}, got {unknown}")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     env = dict(os.environ)
     result = provenance() | {
