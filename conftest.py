@@ -8,6 +8,7 @@ os.environ.setdefault(
 )  # small SciPy solves under contention
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -19,3 +20,20 @@ collect_ignore = [
     for name in ("brax", "gymnasium")
     if not importlib.util.find_spec(name)
 ]
+
+
+@pytest.fixture
+def refused(capsys):
+    """``refused(argv)``: run the CLI in this process on arguments it must refuse;
+    checks exit code 2 and returns the last line of its stderr."""
+    from jaxtransfer.cli import main
+
+    def run(argv: list[str]) -> str:
+        try:
+            code = main(argv)
+        except SystemExit as exit_:  # argparse's own errors
+            code = exit_.code
+        assert code == 2
+        return capsys.readouterr().err.strip().splitlines()[-1]
+
+    return run

@@ -1,16 +1,14 @@
 """Training throughput of our PPO: environment steps per second, compile time apart.
 
 Compiles ``jax.jit(jax.vmap(train))`` once (timed as ``compile_s``), then times
-``--repeats`` calls with ``jax.block_until_ready`` and reports the median. Stable-
-Baselines3 is timed on the same budget only if ``stable_baselines3`` and ``torch``
-import; otherwise the JSON records ``"sb3": "not installed"``.
+``--repeats`` calls with ``jax.block_until_ready`` and reports the median. SB3 on the
+same settings is ``ppo_sb3.py``'s baseline.
 
     python benchmarks/ppo_throughput.py --system temperature --seeds 1 5 \
         --budget-scale 0.25 --out results/benchmarks/ppo_throughput.json
 """
 
 import argparse
-import importlib.util
 import json
 import statistics
 import sys
@@ -58,13 +56,6 @@ def time_ours(config, seeds: int, repeats: int) -> dict:
     }
 
 
-def time_sb3(config) -> dict | str:
-    """SB3 PPO on a gym port of the system, or ``"not installed"``."""
-    if not all(importlib.util.find_spec(m) for m in ("stable_baselines3", "torch")):
-        return "not installed"
-    return "installed, but no gym port of the jaxtransfer systems is provided here"
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--system", default="temperature", choices=NAMES)
@@ -85,7 +76,6 @@ def main(argv=None) -> int:
         "budget_scale": args.budget_scale,
         "config": {k: v for k, v in vars(config).items() if not k.startswith("_")},
         "ours": [time_ours(config, seeds, args.repeats) for seeds in args.seeds],
-        "sb3": time_sb3(config),
     }
     write_atomic(args.out, json.dumps(finish(result), indent=1) + "\n")
     print(json.dumps(result["ours"], indent=1))

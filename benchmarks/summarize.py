@@ -447,10 +447,14 @@ def target_sb3(results):
         )
     worst = sb3.get("min_ratio_cold")
     verdict = met(worst, 30)
-    if verdict == "not met":
+    rows = [r for r in sb3["systems"].values() if "ratio_cold" in r]
+    if verdict == "not met" and rows:
+        row = min(rows, key=lambda r: r["ratio_cold"])
+        name = next(k for k, r in sb3["systems"].items() if r is row)
+        cold = row["ours"]["cold"]
         verdict += (
-            f" (worst cold {worst}x); compile bounds it: compare the cold, cached and "
-            "warm ratios"
+            f" (worst {name}, cold {worst}x: our compile {cold['compile_s']} s of our "
+            f"{cold['total_s']} s; at most {row['ratio_warm']}x with a free compile)"
         )
     return "; ".join(cells) + f" {stamp(sb3)}", verdict
 

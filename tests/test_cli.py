@@ -57,11 +57,14 @@ def test_reproduce_lqr_one_system(tmp_path):
         ),
     ],
 )
-def test_bad_options_fail_with_one_line(args, message):
-    proc = run_cli(*args)
+def test_bad_options_fail_with_one_line(args, message, refused):
+    assert message in refused(args)
+
+
+def test_the_module_refuses_bad_options_as_a_command():
+    proc = run_cli("sweep", "--faults", "0")
     assert proc.returncode == 2
-    last = proc.stderr.strip().splitlines()[-1]
-    assert message in last
+    assert "must be >= 1" in proc.stderr.strip().splitlines()[-1]
 
 
 def test_sweep_numbers_outside_zero_one_parse():

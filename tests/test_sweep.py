@@ -66,8 +66,8 @@ def _config(**overrides):
     return SweepConfig(**(base | overrides))
 
 
-def _arrays(folder):
-    with np.load(folder / "spring_mass" / "lqr" / "arrays.npz") as data:
+def _arrays(folder, system="spring_mass"):
+    with np.load(folder / system / "lqr" / "arrays.npz") as data:
         return {k: data[k] for k in data.files}
 
 
@@ -160,62 +160,30 @@ def test_unstable_and_uncontrollable_faults_give_finite_flagged_results(tmp_path
         (["--controller", "lqr", "--mpc-planner", "authors"], "applies only to"),
     ],
 )
-def test_sweep_rejects_bad_options(args, message, tmp_path):
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "jaxtransfer.cli",
-            "sweep",
-            "--out",
-            str(tmp_path),
-            *args,
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert message in lines[-1]
+def test_sweep_rejects_bad_options(args, message, tmp_path, refused):
+    assert message in refused(["sweep", "--out", str(tmp_path), *args])
     assert not any((tmp_path).iterdir())
 
 
-def test_sweep_leaves_files_it_did_not_write_alone(tmp_path):
-    def sweep(out):
-        return subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "jaxtransfer.cli",
-                "sweep",
-                "--system",
-                "temperature",
-                "--faults",
-                "4",
-                "--chunk-size",
-                "4",
-                "--strategy",
-                "none",
-                "--out",
-                str(out),
-            ],
-            capture_output=True,
-            text=True,
-        )
+def test_sweep_leaves_files_it_did_not_write_alone(tmp_path, refused):
+    from jaxtransfer.cli import main
+
+    def argv(out):
+        args = ["sweep", "--system", "temperature", "--faults", "4", "--chunk-size"]
+        return args + ["4", "--strategy", "none", "--out", str(out)]
 
     readme = tmp_path / "README.md"
     readme.write_text("my own notes")
-    proc = sweep(tmp_path)
-    assert proc.returncode == 2
-    assert "holds a README.md that jaxtransfer sweep did not write" in proc.stderr
+    message = refused(argv(tmp_path))
+    assert "holds a README.md that jaxtransfer sweep did not write" in message
     assert readme.read_text() == "my own notes"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["README.md"]
     a_file = tmp_path / "a_file"
     a_file.write_text("")
-    assert "is a file, not a folder" in sweep(a_file).stderr
+    assert "is a file, not a folder" in refused(argv(a_file))
     out = tmp_path / "sweep"
-    assert sweep(out).returncode == 0
-    assert sweep(out).returncode == 0  # its own README and figures: rewritten
+    assert main(argv(out)) == 0
+    assert main(argv(out)) == 0  # its own README and figures: rewritten
     assert (out / "transfer_outcomes.png").exists()
 
 
@@ -244,7 +212,7 @@ def test_sweep_killed_after_one_pair_resumes_in_its_folder(tmp_path, monkeypatch
 
 def test_two_host_devices_give_the_same_arrays(tmp_path):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    args = ["sweep", "--system", "spring_mass", "--faults", "8", "--chunk-size", "4"]
+    args = ["sweep", "--system", "temperature", "--faults", "8", "--chunk-size", "4"]
     args += ["--strategy", "none"]
     for devices, folder in (("1", "one"), ("2", "two")):
         subprocess.run(
@@ -263,7 +231,7 @@ def test_two_host_devices_give_the_same_arrays(tmp_path):
             env=env,
             timeout=600,  # a hang fails here instead of stalling CI
         )
-    one, two = _arrays(tmp_path / "one"), _arrays(tmp_path / "two")
+    one, two = (_arrays(tmp_path / f, "temperature") for f in ("one", "two"))
     for key in one:
         np.testing.assert_allclose(two[key], one[key], rtol=1e-6, err_msg=key)
 

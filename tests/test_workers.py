@@ -22,7 +22,7 @@ def _sweep(out, *extra, env=None):
             "jaxtransfer.cli",
             "sweep",
             "--system",
-            "spring_mass",
+            "temperature",
             "--faults",
             "4",
             "--chunk-size",
@@ -50,12 +50,11 @@ def test_two_workers_give_the_arrays_of_one(tmp_path):
     two = _sweep(tmp_path / "two", "--workers", "2", env=env)
     assert one.returncode == 0, one.stderr
     assert two.returncode == 0, two.stderr
-    for system in ("spring_mass",):
-        ours = _arrays(tmp_path / "two" / system / "lqr" / "arrays.npz")
-        ref = _arrays(tmp_path / "one" / system / "lqr" / "arrays.npz")
-        assert set(ours) == set(ref)
-        for key in ref:
-            np.testing.assert_array_equal(ours[key], ref[key], err_msg=key)
+    ours = _arrays(tmp_path / "two" / "temperature" / "lqr" / "arrays.npz")
+    ref = _arrays(tmp_path / "one" / "temperature" / "lqr" / "arrays.npz")
+    assert set(ours) == set(ref)
+    for key in ref:
+        np.testing.assert_array_equal(ours[key], ref[key], err_msg=key)
     assert (tmp_path / "two" / "README.md").exists()
     assert "2 worker processes" in (tmp_path / "two" / "README.md").read_text()
     assert any((tmp_path / "cache").iterdir())  # the CLI filled its compile cache
