@@ -109,7 +109,7 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
     out = {f"returns_{name}": returns[i] for i, name in enumerate(POLICIES)}
     out |= {f"diverged_{name}": hit_bound[i] for i, name in enumerate(POLICIES)}
     out |= {
-        "oracle_valid": stabilising[0] & ~hit_bound[3],
+        "oracle_valid": stabilising[0] & ~out["diverged_oracle"],
         "oracle_design_stabilising": stabilising[0],
         "certainty_equivalent_valid": stabilising[1],
     }

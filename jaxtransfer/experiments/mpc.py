@@ -93,7 +93,7 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
     out = {f"returns_{name}": returns[i] for i, name in enumerate(POLICIES)}
     out |= {f"diverged_{name}": hit_bound[i] for i, name in enumerate(POLICIES)}
     out |= {
-        "oracle_valid": ~hit_bound[3],
+        "oracle_valid": ~out["diverged_oracle"],
         "certainty_equivalent_valid": adaptation.fault_hat_finite,
     }
     return out | adaptation.diagnostics(source) | adaptation.matrices()
