@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# Reruns every committed sweep that evaluates the safe-adaptation strategies, at the
+# current STRATEGIES_VERSION (docs/safety.md), in the order their inputs need: the
+# seed-1 tuning sweeps, the gate tuned on them, the seed-0 evaluation sweeps under that
+# gate, then the buffer study. Each command is its folder's README command; chunks
+# resume, so rerunning this script after a kill continues where it stopped (commit
+# finished chunk folders with `git add -f` if a session may end first). About 6-8 h on
+# the 2-core development machine. `DRY=echo bash results/sweeps/rerun_strategies.sh`
+# prints the commands instead. Not covered: the LQR pairs of rotation_scale_random,
+# whose folder also holds MPC sweeps (rerun them as its README says). `--system all`
+# in the older READMEs meant these four systems; it now includes the spacecraft.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+export OPENBLAS_NUM_THREADS=1
+BIN=${BIN:-.venv/bin}
+DRY=${DRY:-}
+S=results/sweeps
+LQR=(--controller lqr --faults 1024 --seed 1)
+TWO=spring_mass,pendulum
+ALL=temperature,spring_mass,pendulum,cartpole
+
+sweep() { $DRY "$BIN/jaxtransfer" sweep "$@"; }
+
+# 1. Seed 1: the sweeps the gate is tuned on.
+sweep --system $ALL "${LQR[@]}" --family diagonal --out $S/gate_tuning/diagonal
+sweep --system $ALL "${LQR[@]}" --family diagonal --buffer-episodes 1 \
+    --out $S/gate_tuning/diagonal_buffer1
+sweep --system $TWO "${LQR[@]}" --family rotation_scale_random \
+    --out $S/gate_tuning/rotation_scale_random
+sweep --system $TWO "${LQR[@]}" --family rotation_scale_random --buffer-episodes 1 \
+    --out $S/gate_tuning/rotation_scale_random_buffer1
+sweep --system $ALL "${LQR[@]}" --family diagonal --buffer-episodes 1 --preset noisy \
+    --workers 2 --out $S/gate_tuning_noisy/diagonal_buffer1
+sweep --system $TWO "${LQR[@]}" --family rotation_scale_random --buffer-episodes 1 \
+    --preset noisy --workers 2 --out $S/gate_tuning_noisy/rotation_scale_random_buffer1
+
+# 2. The gate's margin and the forecast's width, tuned on seed 1 (tuning.json).
+for folder in $S/gate_tuning $S/gate_tuning_noisy; do
+    $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate "$folder"
+done
+gate() {  # --gate-margin and --forecast-width from a tuning.json
+    if [ -n "$DRY" ]; then echo "--gate-margin <margin of $1> --forecast-width <width>"
+    else "$BIN/python" -c "import json, sys; t = json.load(open(sys.argv[1]));
+print('--gate-margin', t['margin'], '--forecast-width', t['width'])" "$1"; fi
+}
+# The clean preset's defaults in SweepConfig came from the last tuning: if the new
+# tuning.json differs, update them (and docs/safety.md) before committing.
+CLEAN=$(gate $S/gate_tuning/tuning.json)
+NOISY=$(gate $S/gate_tuning_noisy/tuning.json)
+
+# 3. Seed 0, 4096 faults: the evaluation under that gate.
+EVAL=(--controller lqr --faults 4096 --buffer-episodes 1)
+# shellcheck disable=SC2086  # $CLEAN and $NOISY are lists of options
+sweep --system $ALL "${EVAL[@]}" --family diagonal $CLEAN \
+    --out $S/safe_adaptation/diagonal
+# shellcheck disable=SC2086
+sweep --system $TWO "${EVAL[@]}" --family rotation_scale_random $CLEAN \
+    --out $S/safe_adaptation/rotation_scale_random
+# shellcheck disable=SC2086
+sweep --system $ALL "${EVAL[@]}" --family diagonal --preset noisy $NOISY --workers 2 \
+    --out $S/safe_adaptation_noisy/diagonal
+# shellcheck disable=SC2086
+sweep --system $TWO "${EVAL[@]}" --family rotation_scale_random --preset noisy $NOISY \
+    --workers 2 --out $S/safe_adaptation_noisy/rotation_scale_random
+
+# 4. How much data: the buffer study.
+$DRY "$BIN/python" -m jaxtransfer.experiments.buffer_study --out $S/buffer_study
