@@ -36,18 +36,10 @@ def host_reference() -> dict:
         for _ in range(200):
             scipy.linalg.solve_continuous_are(A, B, np.eye(2), np.eye(1))
 
-    def median_s(work):
-        times = []
-        for _ in range(3):
-            start = time.perf_counter()
-            work()
-            times.append(time.perf_counter() - start)
-        return round(sorted(times)[1], 4)
-
     return {
         "work": "a 1e6-step Python loop; 200 SciPy CAREs of a 2-state system",
-        "python_loop_s": median_s(python_loop),
-        "scipy_care_s": median_s(care),
+        "python_loop_s": round(median_s(python_loop), 4),
+        "scipy_care_s": round(median_s(care), 4),
         "two_processes": two_process_speed(),
     }
 
@@ -74,6 +66,11 @@ def _workload(kind: str) -> float:
             for _ in range(10):
                 np.copyto(target, source)
 
+    return median_s(work)
+
+
+def median_s(work) -> float:
+    """Median seconds of 3 calls of ``work()``."""
     times = []
     for _ in range(3):
         start = time.perf_counter()

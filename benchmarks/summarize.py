@@ -447,11 +447,10 @@ def target_sb3(results):
         )
     worst = sb3.get("min_ratio_cold")
     verdict = met(worst, 30)
-    rows = [r for r in sb3["systems"].values() if "ratio_cold" in r]
-    if verdict == "not met" and rows:
-        row = min(rows, key=lambda r: r["ratio_cold"])
-        name = next(k for k, r in sb3["systems"].items() if r is row)
-        cold = row["ours"]["cold"]
+    timed = {k: r for k, r in sb3["systems"].items() if "ratio_cold" in r}
+    if verdict == "not met" and timed:
+        name = min(timed, key=lambda k: timed[k]["ratio_cold"])
+        row, cold = timed[name], timed[name]["ours"]["cold"]
         verdict += (
             f" (worst {name}, cold {worst}x: our compile {cold['compile_s']} s of our "
             f"{cold['total_s']} s; at most {row['ratio_warm']}x with a free compile)"
