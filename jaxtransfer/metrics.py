@@ -101,10 +101,15 @@ def time_to_threshold(curve, steps, J_source, J_oracle):
         ``reached: (N,)`` bool. Where the gap is not :func:`gap_defined` the caller
         leaves the fault out.
     """
-    curve = np.asarray(curve, np.float64)
     J_s, J_o = np.asarray(J_source, np.float64), np.asarray(J_oracle, np.float64)
-    threshold = J_s + THRESHOLD_FRACTION * (J_o - J_s)
-    hit = curve >= threshold[..., None]
+    return first_reach(curve, steps, J_s + THRESHOLD_FRACTION * (J_o - J_s))
+
+
+def first_reach(curve, steps, threshold):
+    """First step at which ``curve: (N, K)`` (at ``steps: (K,)``) reaches
+    ``threshold: (N,)``: ``(step: (N,) float, inf where censored, reached: (N,))``."""
+    curve = np.asarray(curve, np.float64)
+    hit = curve >= np.asarray(threshold, np.float64)[..., None]
     reached = hit.any(-1)
     first = np.argmax(hit, axis=-1)
     step = np.where(reached, np.asarray(steps, np.float64)[first], np.inf)

@@ -352,10 +352,12 @@ def _plot_choices(folder: Path, sweeps: dict) -> Path:
         magnitude = arrays["fault_magnitude"]
         edges = np.quantile(magnitude, np.linspace(0, 1, 9))
         bins = np.clip(np.searchsorted(edges, magnitude, side="right") - 1, 0, 7)
-        centres = 0.5 * (edges[1:] + edges[:-1])
+        filled = np.unique(bins)  # few or tied magnitudes leave some octiles empty
+        centres = 0.5 * (edges[1:] + edges[:-1])[filled]
+        choice = arrays["selected_choice"]
         shares = np.array(
             [
-                [np.mean(arrays["selected_choice"][bins == b] == i) for b in range(8)]
+                [np.mean(choice[bins == b] == i) for b in filled]
                 for i in range(-1, len(names) - 1)
             ]
         )

@@ -274,7 +274,10 @@ def test_only_sweeps_with_strategies_carry_the_strategies_version(monkeypatch):
             system="spring_mass", controller="lqr", strategy="none"
         ),
         "mpc": SweepConfig(system="spring_mass", controller="mpc"),
-        "ppo": SweepConfig(system="spring_mass", controller="ppo"),
+        "ppo, all": SweepConfig(system="spring_mass", controller="ppo"),
+        "ppo, none": SweepConfig(
+            system="spring_mass", controller="ppo", strategy="none"
+        ),
     }
     before = {name: config.fingerprint() for name, config in configs.items()}
     monkeypatch.setattr(
@@ -283,4 +286,52 @@ def test_only_sweeps_with_strategies_carry_the_strategies_version(monkeypatch):
     moved = {
         name for name, config in configs.items() if config.fingerprint() != before[name]
     }
-    assert moved == {"lqr, all", "lqr, plain"}
+    assert moved == {"lqr, all", "lqr, plain", "ppo, all"}
+
+
+def test_all_means_the_strategies_a_controller_defines():
+    from jaxtransfer.experiments import SweepConfig, candidates
+
+    def config(controller, strategy="all"):
+        return SweepConfig(system="pendulum", controller=controller, strategy=strategy)
+
+    assert candidates.chosen(config("lqr")) == strategies.STRATEGIES
+    ppo = ("plain", "executed", "nonlinear", "refined", "selected")
+    assert candidates.chosen(config("ppo")) == ppo
+    assert candidates.chosen(config("mpc")) == ()
+    assert candidates.chosen(config("ppo", "refined,plain")) == ("plain", "refined")
+    with pytest.raises(ValueError, match="'ce' is not defined for the ppo controller"):
+        config("ppo", "plain,ce")
+    with pytest.raises(ValueError, match="strategy applies to the lqr/ppo controller"):
+        config("mpc", "plain")
+
+
+def test_steps_to_match_refined_on_hand_made_curves():
+    from jaxtransfer.experiments.ppo import steps_to_match_refined
+
+    arrays = {
+        "returns_refined": np.array([[10.0, 10.0], [20.0, 20.0], [5.0, 5.0]]),
+        "diverged_refined": np.array([False, False, True]),
+        # tau(10) = 0.11 and tau(20) = 0.21: fault 0 matches at step 100, fault 1
+        # never does, fault 2 is left out (refined diverged).
+        "eval_curve_pi_t_plus": np.array([[0, 9.95, 12], [0, 5, 19.7], [99, 99, 99]]),
+        "curve_steps": np.array([0.0, 100.0, 200.0]),
+    }
+    entry = steps_to_match_refined(arrays)
+    assert (entry["faults"], entry["excluded_refined_diverged"]) == (2, 1)
+    plus = entry["pi_t_plus"]
+    assert (plus["reached"], plus["censored"]) == (1, 1)
+    assert plus["fraction"] == [0.0, 0.5, 0.5]
+    assert "pi_t_plus_identified" not in entry
+
+
+def test_the_choices_figure_takes_a_sweep_of_two_tied_faults(tmp_path):
+    from jaxtransfer.plotting import _plot_choices
+
+    arrays = {
+        "fault_magnitude": np.array([0.5, 0.5]),
+        "selected_choice": np.array([-1, 0]),
+        "forecast_plain": np.zeros(2),
+    }
+    path = _plot_choices(tmp_path, {("spring_mass", "lqr"): arrays})
+    assert path.stat().st_size > 0

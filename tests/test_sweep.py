@@ -334,7 +334,18 @@ def test_ppo_sweep_keeps_evaluation_curves_and_guards_its_source_policy(tmp_path
         first["returns_transfer_known"].mean(-1),
         rtol=1e-6,
     )
+    # The strategies of pi_t: the deployed policy's returns are the chosen one's.
+    names = ["source", "transfer_identified", "executed", "nonlinear", "refined"]
+    for i, c in enumerate(first["selected_choice"]):
+        np.testing.assert_array_equal(
+            first["returns_selected"][i], first[f"returns_{names[c + 1]}"][i]
+        )
+    assert "forecast_ce" not in first and "refined" in summary["versus_source"]
+    assert summary["strategies"]["selected_vs_source"]["faults"] == 3
     fine = summary["fine_tuning"]
+    match = fine["steps_to_match_refined"]
+    assert match["faults"] + match["excluded_refined_diverged"] == 3
+    assert match["pi_t_plus"]["steps"] == steps.tolist()
     assert set(fine["reached_by_step"]) == {"pi_s_star", "pi_t_minus", "pi_t_plus"}
     assert fine["oracle"].startswith("LQR")
     table = fine_tuning_table([folder / "summary.json", folder / "summary.json"])

@@ -43,6 +43,10 @@ class Experiment(NamedTuple):
         noise: every rollout of ``context`` and ``per_fault`` gets its noise keys
             (:func:`~jaxtransfer.rollout.noise_keys`), so the controller runs under
             presets with noise; others refuse them.
+        strategies: the safe-adaptation strategies the controller defines, in
+            :data:`~jaxtransfer.experiments.strategies.STRATEGIES`' order
+            (:mod:`~jaxtransfer.experiments.candidates`); ``--strategy all`` means
+            these. A controller with some lists the strategies' options among its own.
     """
 
     policies: tuple[str, ...]
@@ -53,6 +57,7 @@ class Experiment(NamedTuple):
     summary: Callable[[dict], dict] | None = None
     settings: Callable[[Env, Any], dict] | None = None
     noise: bool = False
+    strategies: tuple[str, ...] = ()
 
 
 CONTROLLERS: dict[str, Experiment] = {}

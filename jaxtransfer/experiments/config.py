@@ -77,23 +77,24 @@ class SweepConfig:
     """``ppo``: also fine-tune ``pi_t^-`` and ``pi_t^+`` from the identified transform
     (Table II(b)); from the known one only otherwise."""
     strategy: str = "all"
-    """``lqr``: the safe-adaptation strategies to evaluate, comma-separated from
-    ``plain, executed, nonlinear, ce, refined, selected``, ``all`` or ``none``
+    """``lqr``, ``ppo``: the safe-adaptation strategies to evaluate, comma-separated
+    from ``plain, executed, nonlinear, ce, refined, selected`` (``ppo``: all but
+    ``ce``), ``all`` (those the controller defines) or ``none``
     (``jaxtransfer.experiments.strategies``)."""
     forecast_episodes: int = 20
-    """``lqr``: fresh initial states each strategy's forecast rolls out from."""
+    """``lqr``, ``ppo``: fresh initial states each strategy's forecast rolls out from."""
     bootstrap: int = 2
-    """``lqr``: refits of the structured model on resampled buffer transitions, for
+    """``lqr``, ``ppo``: refits of the structured model on resampled buffer transitions, for
     the forecasts' intervals."""
     gate_margin: float = 0.0
-    """``lqr``: the gate deploys a candidate only if its forecast gain over ``pi_s``,
+    """``lqr``, ``ppo``: the gate deploys a candidate only if its forecast gain over ``pi_s``,
     less ``gate_margin`` spreads, beats the tolerance (the default is tuned on seed 1:
     ``results/sweeps/gate_tuning/tuning.json``)."""
     forecast_width: float = 0.95
-    """``lqr``: a forecast's interval is its mean -+ ``forecast_width`` sigma (tuned on
+    """``lqr``, ``ppo``: a forecast's interval is its mean -+ ``forecast_width`` sigma (tuned on
     seed 1 to cover 90 % of realised returns)."""
     refine_steps: int = 5
-    """``lqr``: gradient steps of the ``refined`` strategy."""
+    """``lqr``, ``ppo``: gradient steps of the ``refined`` strategy."""
     mpc_planner: str = "exact"
     """``mpc``: ``"exact"`` Jacobians of the model (forward mode, ``jax.jvp``), or ``"authors"``:
     mpc.pytorch's finite differences with the model's stored derivative overwritten
@@ -140,6 +141,14 @@ class SweepConfig:
                 f"strategy must be 'all', 'none' or names from {STRATEGIES}, got "
                 f"{self.strategy!r}"
             )
+        undefined = [s for s in asked if s in STRATEGIES]
+        undefined = [s for s in undefined if s not in experiment.strategies]
+        if "strategy" in experiment.options and undefined:
+            raise ValueError(
+                f"strategy {undefined[0]!r} is not defined for the {self.controller} "
+                f"controller; choose from {', '.join(experiment.strategies)}, 'all' or "
+                "'none'"
+            )
         if asked == ["selected"]:
             raise ValueError(
                 "strategy 'selected' chooses among the candidates chosen with it: add "
@@ -176,12 +185,12 @@ class SweepConfig:
         fields, the controller's own options, :data:`RESULTS_VERSION` and, for a sweep
         that runs strategies, :data:`~jaxtransfer.experiments.strategies.
         STRATEGIES_VERSION`."""
-        from jaxtransfer.experiments import strategies
+        from jaxtransfer.experiments import candidates, strategies
 
         options = get_controller(self.controller).options
         fields = {name: getattr(self, name) for name in (*COMMON_FIELDS, *options)}
         fields["results_version"] = RESULTS_VERSION
-        if "strategy" in options and strategies.chosen(self):
+        if "strategy" in options and candidates.chosen(self):
             fields["strategies_version"] = strategies.STRATEGIES_VERSION
         digest = hashlib.sha256(json.dumps(fields, sort_keys=True).encode())
         return digest.hexdigest()[:16]

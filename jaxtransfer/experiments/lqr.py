@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from jaxtransfer.control import linear_feedback, lqr
 from jaxtransfer.control.lqr import lqr_stabilising
 from jaxtransfer.env import Env
-from jaxtransfer.experiments import safety, strategies
+from jaxtransfer.experiments import candidates, safety, strategies
 from jaxtransfer.experiments.adaptation import adapt, source_model, start_states
 from jaxtransfer.experiments.base import CLASSICAL_POLICIES as POLICIES
 from jaxtransfer.experiments.base import Experiment
@@ -27,15 +27,7 @@ from jaxtransfer.rollout import episode_return, noise_keys
 from jaxtransfer.systems.base import linearize
 from jaxtransfer.transform import Transform, make_transformed_policy
 
-STRATEGY_OPTIONS = (
-    "buffer_steps",
-    "strategy",
-    "forecast_episodes",
-    "bootstrap",
-    "gate_margin",
-    "forecast_width",
-    "refine_steps",
-)
+STRATEGY_OPTIONS = ("buffer_steps", *candidates.OPTIONS)
 """The SweepConfig fields of the safe-adaptation strategies and the buffer study."""
 transformed_feedback = make_transformed_policy(linear_feedback)
 """``u = S x + M (-K x)`` with params ``(K, Transform)``."""
@@ -113,13 +105,24 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
         "oracle_design_stabilising": stabilising[0],
         "certainty_equivalent_valid": stabilising[1],
     }
-    if strategies.chosen(config):
+    if candidates.chosen(config):
         realised = {
             name: (returns[i], hit_bound[i])
             for name, i in (("source", 0), ("plain", 2), ("ce", 4))
         }
-        out |= strategies.for_lqr(
-            env, config, context, fault, index, adaptation, K_design[1], realised
+        ce = strategies.Candidate(linear_feedback, K_design[1], realised["ce"])
+        out |= candidates.evaluate(
+            env,
+            config,
+            context,
+            fault,
+            index,
+            adaptation,
+            source,
+            linear_feedback,
+            K_s,
+            realised,
+            ce,
         )
     return out | adaptation.diagnostics(source) | adaptation.matrices()
 
@@ -136,6 +139,7 @@ EXPERIMENT = Experiment(
     context=context,
     per_fault=per_fault,
     options=STRATEGY_OPTIONS,
+    strategies=strategies.STRATEGIES,
     summary=summary,
     noise=True,
 )

@@ -31,8 +31,8 @@ def paper_config(system: str, controller_name: str, preset: str, seed: int, **fi
     env = noise_free(tasks.make(system, preset), "the paper's tables")
     held_out = not env.preset.identify_from_eval_states
     fields = {"held_out_buffer": held_out, **fields}
-    if controller_name == "lqr":  # the tables print no strategy beyond the paper's
-        fields.setdefault("strategy", "none")
+    if "strategy" in controller(controller_name).options:
+        fields.setdefault("strategy", "none")  # the tables print none of them
     return SweepConfig(
         system=system,
         controller=controller_name,

@@ -11,7 +11,8 @@ fault; also from the estimate with ``finetune_identified``) are fine-tuned on ``
 at ``finetune_budget_scale``, and after every PPO update their deterministic policy is
 evaluated on the same fixed states that give ``J``: their evaluation curves, whose
 first point (step 0) is the policy before fine-tuning and whose last is the final
-evaluation. Table II is this ``per_fault`` on the paper's fault with
+evaluation. The safe-adaptation strategies of ``pi_t`` (all but ``ce``) run beside
+them (:mod:`~jaxtransfer.experiments.candidates`). Table II is this ``per_fault`` on the paper's fault with
 ``source_seeds`` = the training seeds and fault index = seed.
 """
 
@@ -28,7 +29,7 @@ import numpy as np
 from jaxtransfer import _io, metrics
 from jaxtransfer.control import linear_feedback, lqr
 from jaxtransfer.env import Env
-from jaxtransfer.experiments import progress
+from jaxtransfer.experiments import candidates, progress, safety, strategies
 from jaxtransfer.experiments.adaptation import adapt, source_model, start_states
 from jaxtransfer.experiments.base import Experiment
 from jaxtransfer.experiments.config import RESULTS_VERSION
@@ -115,6 +116,9 @@ def make_context(env: Env, config, params: PolicyParams) -> dict:
         "params": params,
         "x0s": x0s,
         "x0s_buffer": x0s_buffer,
+        "x0s_forecast": strategies.forecast_states(
+            env, config.forecast_episodes, config.seed
+        ),
         "key": seed_keys(config.seed, 2, config.source_seeds),
         "source": jax.vmap(fit)(params),
         "returns_source_nominal": jax.vmap(lambda p: evaluate(p, nominal)[0])(params),
@@ -206,6 +210,21 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
         )
     )(x0s)
     runs["oracle"] = (oracle[0], oracle[1].any())
+    out = {}
+    if candidates.chosen(config):
+        realised = {"source": runs["source"], "plain": runs["transfer_identified"]}
+        out |= candidates.evaluate(
+            env,
+            config,
+            context,
+            fault,
+            index,
+            adaptation,
+            seeded["source"],
+            networks.mean,
+            params,
+            realised,
+        )
 
     starts = {"": (params, pi_t)}
     if config.finetune_identified:
@@ -213,7 +232,6 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
             None,
             params.replace(transform=adaptation.identified),
         )
-    out = {}
     for suffix, (plain, transformed) in starts.items():
         tuned = {"pi_t_minus": trainer("pi_t^-" + suffix)(key, fault, transformed)}
         tuned["pi_t_plus"] = trainer("pi_t^+" + suffix, True)(key, fault, transformed)
@@ -260,7 +278,9 @@ def summary(arrays: dict) -> dict:
     """Fine-tuning entries: per fine-tune the "fraction reached by step" curve and
     median time to threshold (evaluation curves against the LQR oracle on the true
     target), the share of faults where ``pi_t^+`` / ``pi_t^-`` reach it before
-    ``pi_s*``, and the steps they save (paired, per fault)."""
+    ``pi_s*``, and the steps they save (paired, per fault); where the sweep ran the
+    strategies, :func:`steps_to_match_refined` and their entry
+    (:func:`~jaxtransfer.experiments.safety.report`)."""
     J = lambda name: arrays[f"returns_{name}"].mean(-1)  # noqa: E731
     defined = metrics.gap_defined(J("source"), J("oracle"), arrays["oracle_valid"])
     steps = arrays["curve_steps"]
@@ -316,7 +336,35 @@ def summary(arrays: dict) -> dict:
                 )
             ),
         }
-    return {"fine_tuning": entries}
+    if "returns_refined" in arrays:
+        entries["steps_to_match_refined"] = steps_to_match_refined(arrays)
+    gate = safety.report(arrays)
+    return {"fine_tuning": entries} | ({"strategies": gate} if gate else {})
+
+
+def steps_to_match_refined(arrays: dict) -> dict:
+    """Per fine-tune of the transform (``pi_t_plus``, and ``pi_t_plus_identified``
+    where the sweep ran it): the "fraction reached by step" curve of the first
+    evaluation point within the tie tolerance of ``refined``'s return (the same
+    states and deterministic policy), on the faults where ``refined`` stayed bounded.
+    ``refined`` spends no RL step: it is gradient ascent on the identified model."""
+    J = arrays["returns_refined"].mean(-1)
+    kept = ~arrays["diverged_refined"]
+    entry = {
+        "threshold": "J_refined - tau (the metrics' tie tolerance)",
+        "faults": int(kept.sum()),
+        "excluded_refined_diverged": int((~kept).sum()),
+    }
+    for name in ("pi_t_plus", "pi_t_plus_identified"):
+        if f"eval_curve_{name}" not in arrays:
+            continue
+        step, reached = metrics.first_reach(
+            arrays[f"eval_curve_{name}"][kept],
+            arrays["curve_steps"],
+            J[kept] - metrics.tolerance(J[kept]),
+        )
+        entry[name] = metrics.reached_by(step, reached, arrays["curve_steps"])
+    return entry
 
 
 def settings(env: Env, config) -> dict:
@@ -343,7 +391,9 @@ EXPERIMENT = Experiment(
         "finetune_budget_scale",
         "source_seeds",
         "finetune_identified",
+        *candidates.OPTIONS,
     ),
+    strategies=("plain", "executed", "nonlinear", "refined", "selected"),
     extras=extras,
     summary=summary,
     settings=settings,

@@ -39,7 +39,7 @@ from jaxtransfer.control.ilqr import box_qp
 from jaxtransfer.env import Env, sample_initial_states
 from jaxtransfer.faults import Fault
 from jaxtransfer.identify import fit_fault_core
-from jaxtransfer.rollout import AnyPolicy, Trajectory, episode_return, noise_keys
+from jaxtransfer.rollout import AnyPolicy, Trajectory, episode_return
 from jaxtransfer.transform import Transform, apply
 
 CANDIDATES = ("plain", "executed", "nonlinear", "ce", "refined")
@@ -405,108 +405,4 @@ def run_strategies(
         "returns_selected": returns[choice + 1],
         "diverged_selected": hits[choice + 1],
     }
-    return out
-
-
-def chosen(config) -> tuple[str, ...]:
-    """The strategies a sweep's ``config.strategy`` asks for, in :data:`STRATEGIES`'
-    order (``"all"``: every one; ``"none"``: none)."""
-    if config.strategy == "none":
-        return ()
-    if config.strategy == "all":
-        return STRATEGIES
-    return tuple(s for s in STRATEGIES if s in config.strategy.split(","))
-
-
-def gate_settings(config) -> GateSettings:
-    """The :class:`GateSettings` of a sweep's config."""
-    return GateSettings(
-        forecast_episodes=config.forecast_episodes,
-        bootstrap=config.bootstrap,
-        margin=config.gate_margin,
-        width=config.forecast_width,
-    )
-
-
-def for_lqr(env, config, context, fault, index, adaptation, K_ce, realised):
-    """The strategies of the LQR experiment on one fault (see :func:`run_strategies`).
-
-    ``plain`` and ``ce`` are the experiment's ``transfer_identified`` and
-    ``certainty_equivalent``, whose ``realised`` ``(returns, diverged)`` it passes in;
-    ``executed``, ``nonlinear`` and ``refined`` transform ``u_s = -K_s x`` as the module
-    docstring says. The candidates of ``selected`` are those chosen besides it.
-    """
-    from jaxtransfer.control import linear_feedback
-    from jaxtransfer.transform import make_transformed_policy
-
-    names = chosen(config)
-    K_s, seed = context["K_s"], config.seed
-    buffer_states = context["x0s_buffer"][: config.buffer_episodes]
-    noise = None
-    if env.noisy:
-        episodes, forecasts = context["x0s"].shape[0], config.forecast_episodes
-        noise = (
-            noise_keys(env, seed, "evaluation", episodes, index),
-            noise_keys(env, seed, "forecast", forecasts, index),
-        )
-    limit = env.action_limit
-    transformed = make_transformed_policy(linear_feedback)
-    identified = adaptation.identified
-    estimate, _ = structured_estimate(env, adaptation.buffer)
-    m = K_s.shape[0]
-    if m == 1:
-        executed = Candidate(
-            make_executed_policy(linear_feedback, limit), (K_s, identified)
-        )
-    else:
-        model = Allocation(
-            A_s=context["source"].A_hat,
-            B_s=context["source"].B_hat,
-            A_t=adaptation.A_t_hat,
-            B_t=adaptation.B_t_hat,
-        )
-        executed = Candidate(
-            make_allocation_policy(linear_feedback, limit), (K_s, model)
-        )
-    builders = {
-        "plain": lambda: Candidate(transformed, (K_s, identified), realised["plain"]),
-        "executed": lambda: executed,
-        "nonlinear": lambda: Candidate(
-            make_nonlinear_policy(env, linear_feedback), (K_s, estimate)
-        ),
-        "ce": lambda: Candidate(linear_feedback, K_ce, realised["ce"]),
-        "refined": lambda: Candidate(
-            transformed,
-            (
-                K_s,
-                refine_transform(
-                    env,
-                    linear_feedback,
-                    K_s,
-                    identified,
-                    estimate,
-                    buffer_states,
-                    steps=config.refine_steps,
-                    keys=noise_keys(env, seed, "refine", len(buffer_states), index),
-                ),
-            ),
-        ),
-    }
-    candidates = {name: builders[name]() for name in names if name != "selected"}
-    key = jax.random.fold_in(jax.random.key(config.seed), STREAMS["bootstrap"])
-    key = jax.random.fold_in(key, index)
-    out = run_strategies(
-        env,
-        fault,
-        context["x0s"],
-        context["x0s_forecast"],
-        Candidate(linear_feedback, K_s, realised["source"]),
-        candidates,
-        adaptation.buffer,
-        key,
-        gate_settings(config),
-        noise,
-    )
-    if "selected" not in names:
-        out = {k: v for k, v in out.items() if "selected" not in k}
     return out
