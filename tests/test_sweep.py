@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -99,6 +100,7 @@ def test_interrupted_sweep_resumes_to_the_same_arrays(tmp_path):
     with np.load(chunks / "chunk_00000.npz") as data:
         old = {k: data[k] for k in data.files if k != "__seconds__"}
     np.savez(chunks / "chunk_00000.npz", **old)
+    (resumed / "spring_mass" / "lqr" / "summary.json").unlink()  # not finished: load
     summary = run_sweep(_config(), resumed, progress_fn=None)
     assert summary["chunk_compute_s"]["chunks_timed"] == 2
     ours, ref = _arrays(resumed), _arrays(reference)
@@ -107,10 +109,31 @@ def test_interrupted_sweep_resumes_to_the_same_arrays(tmp_path):
         np.testing.assert_array_equal(ours[key], ref[key], err_msg=key)
 
 
+def test_a_finished_sweep_is_summarised_again_not_recomputed(tmp_path, monkeypatch):
+    from jaxtransfer.experiments import runner
+
+    first = run_sweep(_config(), tmp_path, progress_fn=None)
+    folder = tmp_path / "spring_mass" / "lqr"
+    shutil.rmtree(folder / "chunks")  # as in a fresh clone: chunks are not committed
+    stamp = (folder / "arrays.npz").stat().st_mtime_ns
+
+    def no_compute(*args):
+        raise AssertionError("a finished sweep was recomputed")
+
+    monkeypatch.setattr(runner, "chunk_evaluator", no_compute)
+    again = run_sweep(_config(), tmp_path, progress_fn=None)
+    assert again == first and (folder / "arrays.npz").stat().st_mtime_ns == stamp
+    # Other settings (or another fault set) are recomputed, not reused.
+    for config in (_config(seed=1), _config(faults=8)):
+        with pytest.raises(AssertionError, match="recomputed"):
+            run_sweep(config, tmp_path, progress_fn=None)
+
+
 def test_corrupt_chunk_is_a_clear_error(tmp_path):
     run_sweep(_config(faults=4), tmp_path, progress_fn=None)
     chunk = tmp_path / "spring_mass" / "lqr" / "chunks" / "chunk_00000.npz"
     chunk.write_bytes(chunk.read_bytes()[:100])
+    (chunk.parents[1] / "summary.json").unlink()  # a finished sweep reads no chunk
     with pytest.raises(ChunkError, match="corrupt.*delete it"):
         run_sweep(_config(faults=4), tmp_path, progress_fn=None)
     chunk.unlink()
@@ -356,6 +379,7 @@ def test_ppo_sweep_keeps_evaluation_curves_and_guards_its_source_policy(tmp_path
     stamp = saved.stat().st_mtime_ns
     for path in (folder / "chunks").iterdir():
         path.unlink()
+    (folder / "summary.json").unlink()  # else finished: nothing to recompute
     run_sweep(config, tmp_path, progress_fn=None)
     assert saved.stat().st_mtime_ns == stamp
     with np.load(folder / "arrays.npz") as data:

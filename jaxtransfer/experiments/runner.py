@@ -185,6 +185,25 @@ def _load_chunk(path: Path, meta: dict) -> tuple[dict, float | None]:
     return arrays, seconds
 
 
+def _digest(faults: Fault) -> str:
+    """A short hash of a fault set's ``F_A`` and ``F_B``."""
+    data = np.asarray(faults.F_A).tobytes() + np.asarray(faults.F_B).tobytes()
+    return hashlib.sha256(data).hexdigest()[:16]
+
+
+def _finished(folder: Path, finished: dict) -> dict | None:
+    """The ``summary.json`` of a sweep in ``folder`` that finished with the same
+    ``{fingerprint, fault_sha256}`` (its chunks may be gone: they are not committed),
+    else ``None``."""
+    try:
+        stored = json.loads((folder / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if stored.get("finished") != finished or not (folder / "arrays.npz").exists():
+        return None
+    return stored
+
+
 def _sharded(tree, devices: int):
     if devices == 1:
         return tree
@@ -234,7 +253,9 @@ def run_sweep(
     chunk, written atomically), then ``arrays.npz`` (all faults), ``faults.csv`` (a
     row per fault, :mod:`~jaxtransfer.experiments.faults_csv`) and ``summary.json``
     (its ``wall_time_s`` is this process's; ``chunk_compute_s`` sums the compute time
-    each chunk file records, whichever run made it).
+    each chunk file records, whichever run made it; ``finished`` the fingerprint and
+    fault hash). A sweep whose ``summary.json`` records the same ``finished`` is not
+    recomputed: its ``arrays.npz`` is summarised again, keeping the recorded times.
     ``progress_fn(label, chunks_done, chunks, faults_done, faults, elapsed_s)`` is
     called after each chunk (``None``: silent).
 
@@ -257,6 +278,24 @@ def run_sweep(
     magnitude = np.asarray(fault_families.magnitude(faults))
     total = faults.F_A.shape[0]
     folder = Path(out) / config.system / config.controller
+    finished = {"fingerprint": config.fingerprint(), "fault_sha256": _digest(faults)}
+    stored = _finished(folder, finished)
+    if stored is not None:
+        if progress_fn is not None:
+            print(
+                f"[{config.system}/{config.controller}] finished earlier under the same "
+                f"settings ({folder / 'summary.json'}): summarised again, not recomputed",
+                file=sys.stderr,
+                flush=True,
+            )
+        if process_index != 0:
+            return None
+        with np.load(folder / "arrays.npz") as data:
+            arrays = {k: data[k] for k in data.files}
+        kept = ("config", "wall_time_s", "chunk_compute_s", "finished")
+        summary = summarise(arrays, experiment.summary) | {k: stored[k] for k in kept}
+        _io.write_atomic(folder / "summary.json", json.dumps(summary, indent=1) + "\n")
+        return summary
     evaluate_chunk = chunk_evaluator(env, config)
     context = None
     size = config.chunk_size
@@ -271,9 +310,7 @@ def run_sweep(
             "fingerprint": config.fingerprint(),
             "chunk": i,
             "faults": count,
-            "fault_sha256": hashlib.sha256(
-                np.asarray(chunk.F_A).tobytes() + np.asarray(chunk.F_B).tobytes()
-            ).hexdigest()[:16],
+            "fault_sha256": _digest(chunk),
         }
         if path.exists():
             chunks[i], seconds[i] = _load_chunk(path, meta)
@@ -337,6 +374,7 @@ def run_sweep(
         "config": dataclasses.asdict(config),
         "wall_time_s": round(time.perf_counter() - t0, 2),
         "chunk_compute_s": _compute_seconds(seconds.values()),
+        "finished": finished,
     }
     _io.write_atomic(folder / "summary.json", json.dumps(summary, indent=1) + "\n")
     return summary
