@@ -27,13 +27,8 @@ from jaxtransfer.rl import (
     sb3_config,
 )
 from jaxtransfer.rl.policies import Networks
-from jaxtransfer.rl.ppo import (
-    EPISODE_WINDOW,
-    EpisodeStats,
-    _record_episodes,
-    permutation,
-    stable_argsort_u32,
-)
+from jaxtransfer.rl.ppo import EPISODE_WINDOW, EpisodeStats, _record_episodes
+from jaxtransfer.rl.shuffle import permutation, stable_argsort_u32
 from jaxtransfer.rollout import episode_returns
 from jaxtransfer.tables.render import rl_cell
 from jaxtransfer.transform import Transform, transform_from_fault
