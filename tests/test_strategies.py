@@ -97,6 +97,40 @@ def test_the_gate_keeps_pi_s_unless_a_lower_bound_clears_the_tolerance():
     assert int(choice) == -1
 
 
+@pytest.mark.parametrize("margin", [0.0, 0.7, 3.0])
+def test_the_offline_gate_is_the_sweeps_gate(margin):
+    """safety.regate (NumPy, from arrays.npz) against strategies.select (the sweep's
+    gate), on random forecasts whose per-state spread is what a margin weighs."""
+    from jaxtransfer.experiments import safety
+
+    rng = np.random.default_rng(1)
+    N, K, B = 64, 20, 3
+    names = ["source", "plain", "executed", "refined"]
+    arrays = {}
+    for c, shift in zip(names, [0.0, 1.0, 1.5, 0.5], strict=True):
+        returns = -10 + shift + rng.normal(0, 3, (N, K)).astype(np.float32)
+        arrays[f"forecast_{c}_returns"] = returns
+        arrays[f"forecast_{c}_draws"] = (
+            returns.mean(-1, keepdims=True) + rng.normal(0, 0.5, (N, B))
+        ).astype(np.float32)
+        arrays[f"forecast_{c}"] = returns.mean(-1)
+
+    def gate(i):
+        candidates = strategies.Forecast(
+            returns=jnp.stack([arrays[f"forecast_{c}_returns"][i] for c in names[1:]]),
+            draws=jnp.stack([arrays[f"forecast_{c}_draws"][i] for c in names[1:]]),
+        )
+        source = strategies.Forecast(
+            returns=arrays["forecast_source_returns"][i],
+            draws=arrays["forecast_source_draws"][i],
+        )
+        return int(strategies.select(candidates, source, margin, metrics.tolerance))
+
+    expected = [gate(i) for i in range(N)]
+    assert len(set(expected)) > 1  # the margin decides on some faults
+    np.testing.assert_array_equal(safety.regate(arrays, margin), expected)
+
+
 def test_a_sweep_with_every_strategy_records_forecasts_and_the_choice(tmp_path):
     from jaxtransfer.experiments import SweepConfig, run_sweep
 

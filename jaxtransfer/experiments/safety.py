@@ -34,18 +34,16 @@ def regate(arrays: dict, margin: float) -> np.ndarray:
     """The gate's choice per fault for ``margin`` (``-1``: keep ``pi_s``), as the
     sweep's gate computes it (:func:`~jaxtransfer.experiments.strategies.select`)."""
     names = candidates_in(arrays)
-    gain = (
-        np.stack([arrays[f"forecast_{c}"] for c in names], 1)
-        - arrays["forecast_source"][:, None]
-    )
-    paired = np.stack(
+    paired = lambda kind: np.stack(  # noqa: E731  (N, C, K or B), paired with pi_s
         [
-            arrays[f"forecast_{c}_draws"] - arrays["forecast_source_draws"]
+            arrays[f"forecast_{c}_{kind}"] - arrays[f"forecast_source_{kind}"]
             for c in names
         ],
         1,
     )
-    lower = gain - margin * paired.std(-1)
+    gains, draws = paired("returns"), paired("draws")
+    sigma = np.sqrt(draws.var(-1) + gains.var(-1) / gains.shape[-1])
+    lower = gains.mean(-1) - margin * sigma
     best = lower.argmax(1)
     tau = metrics.tolerance(arrays["forecast_source"])
     return np.where(lower[np.arange(len(best)), best] > tau, best, -1)
@@ -156,8 +154,9 @@ def coverage_at(arrays: dict, width: float) -> dict[str, float]:
 def tune(paths: list[Path]) -> dict:
     """The margin and width on a tuning sweep's ``arrays.npz`` files: the smallest
     margin whose gate is harmful on at most :data:`HARM_TARGET` of the faults in every
-    file (from a grid), and the width whose 90 % intervals cover closest to 90 % of
-    the faults over all candidates and files."""
+    file (from a grid; its largest, with ``harm_target_met`` false, where none is),
+    and the width whose intervals cover closest to 90 % of the faults over all
+    candidates and files (``coverage``: that mean)."""
     sweeps = {}
     for path in paths:
         with np.load(path) as data:
@@ -171,7 +170,7 @@ def tune(paths: list[Path]) -> dict:
         for m in margins
     }
     safe = [m for m, h in harms.items() if max(h.values()) <= HARM_TARGET]
-    margin = min(safe) if safe else float(margins[-1])
+    margin = min(safe) if safe else float(margins[-1])  # target missed: the largest
     widths = np.round(np.arange(0.25, 8.01, 0.05), 2)
     coverage = {
         float(w): float(
@@ -183,6 +182,8 @@ def tune(paths: list[Path]) -> dict:
     return {
         "margin": margin,
         "width": width,
+        "harm_target_met": bool(safe),
+        "coverage": coverage[width],
         "harmful_by_margin": harms,
         "coverage_by_width": coverage,
         "files": list(sweeps),

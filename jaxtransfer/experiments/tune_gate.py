@@ -23,7 +23,11 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"no **/lqr/arrays.npz under {folder}")
     result = tune(paths)
     (folder / "tuning.json").write_text(json.dumps(result, indent=1) + "\n")
-    print(f"margin {result['margin']}, width {result['width']}")
+    missed = "" if result["harm_target_met"] else " (no margin meets the harm target)"
+    print(
+        f"margin {result['margin']}{missed}, width {result['width']} (mean coverage "
+        f"{result['coverage']:.3f})"
+    )
 
 
 if __name__ == "__main__":
