@@ -17,7 +17,9 @@ export OPENBLAS_NUM_THREADS=1
 BIN=${BIN:-.venv/bin}
 DRY=${DRY:-}
 S=results/sweeps
-LQR=(--controller lqr --faults 1024 --seed 1)
+# The tuning sweeps' own gate does not matter (tune_gate re-gates them offline); it is
+# fixed here so that they do not depend on SweepConfig's defaults, which it tunes.
+LQR=(--controller lqr --faults 1024 --seed 1 --gate-margin 0.0 --forecast-width 0.95)
 TWO=spring_mass,pendulum
 ALL=temperature,spring_mass,pendulum,cartpole
 
