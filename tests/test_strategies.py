@@ -1,5 +1,7 @@
 """Safe-adaptation strategies: the transforms' closed forms, the refinement, the gate."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -321,6 +323,21 @@ def test_only_sweeps_with_strategies_carry_the_strategies_version(monkeypatch):
         name for name, config in configs.items() if config.fingerprint() != before[name]
     }
     assert moved == {"lqr, all", "lqr, plain", "ppo, all"}
+
+
+def test_the_gates_settings_key_only_sweeps_that_run_strategies():
+    from jaxtransfer.experiments import SweepConfig
+
+    def moves(asked, **change):
+        config = SweepConfig(system="spring_mass", controller="lqr", strategy=asked)
+        return (
+            config.fingerprint() != dataclasses.replace(config, **change).fingerprint()
+        )
+
+    for change in ({"gate_margin": 9.0}, {"forecast_width": 0.1}, {"bootstrap": 7}):
+        assert moves("all", **change) and moves("plain,ce,selected", **change)
+        assert not moves("none", **change)  # retuning the gate keeps them finished
+    assert moves("none", strategy="plain")
 
 
 def test_all_means_the_strategies_a_controller_defines():

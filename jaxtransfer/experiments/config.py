@@ -86,11 +86,11 @@ class SweepConfig:
     bootstrap: int = 2
     """``lqr``, ``ppo``: refits of the structured model on resampled buffer transitions, for
     the forecasts' intervals."""
-    gate_margin: float = 0.0
+    gate_margin: float = 1.5
     """``lqr``, ``ppo``: the gate deploys a candidate only if its forecast gain over ``pi_s``,
     less ``gate_margin`` spreads, beats the tolerance (the default is tuned on seed 1:
     ``results/sweeps/gate_tuning/tuning.json``)."""
-    forecast_width: float = 0.95
+    forecast_width: float = 2.2
     """``lqr``, ``ppo``: a forecast's interval is its mean -+ ``forecast_width`` sigma (tuned on
     seed 1 to cover 90 % of realised returns)."""
     refine_steps: int = 5
@@ -182,15 +182,20 @@ class SweepConfig:
 
     def fingerprint(self) -> str:
         """A hash of everything that determines the per-fault results: the common
-        fields, the controller's own options, :data:`RESULTS_VERSION` and, for a sweep
-        that runs strategies, :data:`~jaxtransfer.experiments.strategies.
-        STRATEGIES_VERSION`."""
+        fields, the controller's own options (the strategies' settings only where it
+        runs strategies), :data:`RESULTS_VERSION` and, for a sweep that runs
+        strategies, :data:`~jaxtransfer.experiments.strategies.STRATEGIES_VERSION`."""
         from jaxtransfer.experiments import candidates, strategies
 
         options = get_controller(self.controller).options
+        runs_strategies = "strategy" in options and bool(candidates.chosen(self))
+        if not runs_strategies:  # the strategies' settings change nothing
+            options = [
+                o for o in options if o == "strategy" or o not in candidates.OPTIONS
+            ]
         fields = {name: getattr(self, name) for name in (*COMMON_FIELDS, *options)}
         fields["results_version"] = RESULTS_VERSION
-        if "strategy" in options and candidates.chosen(self):
+        if runs_strategies:
             fields["strategies_version"] = strategies.STRATEGIES_VERSION
         digest = hashlib.sha256(json.dumps(fields, sort_keys=True).encode())
         return digest.hexdigest()[:16]
