@@ -308,13 +308,13 @@ class GateSettings(NamedTuple):
         margin: the gate's lower bound is ``gain - margin * spread``.
         width: the forecast interval is ``mean -+ width * sigma``.
 
-    The defaults are :class:`~jaxtransfer.experiments.SweepConfig`'s, tuned on seed 1.
+    :class:`~jaxtransfer.experiments.SweepConfig` holds the defaults, tuned on seed 1.
     """
 
-    forecast_episodes: int = 20
-    bootstrap: int = 2
-    margin: float = 0.0
-    width: float = 0.95
+    forecast_episodes: int
+    bootstrap: int
+    margin: float
+    width: float
 
 
 def forecast_states(env: Env, count: int, seed: int) -> jax.Array:
