@@ -7,8 +7,10 @@
 # command; chunks resume and a finished sweep is not recomputed (its summary.json
 # records its fingerprint), so rerunning this script after a kill continues where it
 # stopped (commit the unfinished sweep's chunk folder with `git add -f` if a session
-# may end first). About 6-8 h on the 2-core development machine, plus the PPO sweep. `DRY=echo bash results/sweeps/rerun_strategies.sh`
-# prints the commands instead. Not covered: the LQR pairs of rotation_scale_random,
+# may end first). Steps 1-4 take about 1.5 h on the 2-core development machine (step 3
+# took 27 min and step 4 10 min at commit 9412ada, sharing the cores with the tests);
+# step 5 more (the spacecraft's strategies compile for tens of minutes).
+# `DRY=echo bash results/sweeps/rerun_strategies.sh` prints the commands instead. Not covered: the LQR pairs of rotation_scale_random,
 # whose folder also holds MPC sweeps (rerun them as its README says). `--system all`
 # in the older READMEs meant these four systems; it now includes the spacecraft.
 set -euo pipefail
