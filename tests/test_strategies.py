@@ -45,6 +45,28 @@ def test_nonlinear_transform_reproduces_the_source_state_change():
         np.testing.assert_allclose(target[1], source[1], rtol=1e-5, atol=1e-6)
 
 
+def test_the_nonlinear_transform_with_several_inputs_is_the_pseudo_inverse():
+    env = jaxtransfer.make("spacecraft", "clean")
+    system, params = env.system, env.system.nominal_params
+    n = system.state_dim
+    rng = np.random.default_rng(0)
+    fault = Fault(
+        F_A=jnp.asarray(np.eye(n) + 0.1 * rng.standard_normal((n, n)), jnp.float32),
+        F_B=jnp.asarray(np.eye(n) + 0.1 * rng.standard_normal((n, n)), jnp.float32),
+    )
+    K = jnp.asarray(rng.standard_normal((4, n)), jnp.float32)
+    policy = jax.jit(strategies.make_nonlinear_policy(env, linear_feedback))
+    for x in 0.3 * rng.standard_normal((3, n)):
+        x = jnp.asarray(x, jnp.float32)
+        G = np.asarray(fault.F_B @ system.input_field(params, x), np.float64)
+        drift = (jnp.eye(n) - fault.F_A) @ system.drift(params, x)
+        u_s = linear_feedback(K, x)
+        want = np.asarray(drift + system.input_field(params, x) @ u_s, np.float64)
+        np.testing.assert_allclose(
+            policy((K, fault), x), np.linalg.pinv(G) @ want, rtol=1e-4, atol=1e-5
+        )
+
+
 def test_refinement_does_not_lower_the_model_return():
     env = jaxtransfer.make("spring_mass", "clean")
     A, B = jaxtransfer.linearize(env.system)

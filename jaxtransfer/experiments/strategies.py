@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import optax
 
 from jaxtransfer import metrics
+from jaxtransfer._linalg import cholesky_factor, cholesky_solve, entries
 from jaxtransfer.control.ilqr import box_qp
 from jaxtransfer.env import Env, sample_initial_states
 from jaxtransfer.faults import Fault
@@ -101,7 +102,9 @@ def make_allocation_policy(source_policy: AnyPolicy, limit: float) -> Callable:
 def make_nonlinear_policy(env: Env, source_policy: AnyPolicy) -> Callable:
     """``u = (F_B g(x))^+ ((I - F_A) f(x) + g(x) u_s)`` with params ``(source_params,
     Fault)``; the pseudo-inverse of the ``(n, m)`` matrix ``F_B g(x)`` by its Gram
-    matrix (zero where ``F_B g(x)`` vanishes)."""
+    matrix (zero where ``F_B g(x)`` vanishes), solved by an unrolled Cholesky for
+    several inputs: with a LAPACK solve inside the rollouts' loops, the spacecraft's
+    chunk program hung on XLA:CPU (docs/safety.md)."""
     system, params = env.system, env.system.nominal_params
 
     def policy(policy_params, x):
@@ -116,7 +119,13 @@ def make_nonlinear_policy(env: Env, source_policy: AnyPolicy) -> Callable:
         gram = G.T @ G
         scale = jnp.trace(gram)
         gram = gram + (1e-7 * scale + 1e-30) * jnp.eye(gram.shape[0], dtype=x.dtype)
-        return jnp.where(scale > 0, jnp.linalg.solve(gram, G.T @ want), 0.0 * u_s)
+        rhs = G.T @ want
+        if gram.shape[0] == 1:  # kept as it was, so single-input results stay bitwise
+            u = jnp.linalg.solve(gram, rhs)
+        else:
+            factor = cholesky_factor(entries(gram))
+            u = jnp.stack(cholesky_solve(factor, list(rhs)))
+        return jnp.where(scale > 0, u, 0.0 * u_s)
 
     return policy
 
