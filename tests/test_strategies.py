@@ -58,10 +58,10 @@ def test_the_nonlinear_transform_with_several_inputs_is_the_pseudo_inverse():
     policy = jax.jit(strategies.make_nonlinear_policy(env, linear_feedback))
     for x in 0.3 * rng.standard_normal((3, n)):
         x = jnp.asarray(x, jnp.float32)
-        G = np.asarray(fault.F_B @ system.input_field(params, x), np.float64)
+        g = system.input_field(params, x)
+        G = np.asarray(fault.F_B @ g, np.float64)
         drift = (jnp.eye(n) - fault.F_A) @ system.drift(params, x)
-        u_s = linear_feedback(K, x)
-        want = np.asarray(drift + system.input_field(params, x) @ u_s, np.float64)
+        want = np.asarray(drift + g @ linear_feedback(K, x), np.float64)
         np.testing.assert_allclose(
             policy((K, fault), x), np.linalg.pinv(G) @ want, rtol=1e-4, atol=1e-5
         )
