@@ -202,5 +202,22 @@ def run_process(command: list[str], env: dict | None = None, timeout: float = 18
     )
 
 
+def chunk_config(system: str, controller: str, strategy: str, faults: int):
+    """The :class:`~jaxtransfer.experiments.SweepConfig` of one chunk of ``faults``:
+    the system's actuator faults where it has actuators, else the diagonal family."""
+    from jaxtransfer import tasks
+    from jaxtransfer.experiments import SweepConfig
+
+    actuated = bool(tasks.make(system).system.actuator_states)
+    return SweepConfig(
+        system=system,
+        controller=controller,
+        family="actuators" if actuated else "diagonal",
+        faults=faults,
+        chunk_size=faults,
+        strategy=strategy,
+    )
+
+
 def self_peak_rss_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)

@@ -35,7 +35,14 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import figure, finish, load, provenance, self_peak_rss_mb  # noqa: E402
+from _common import (  # noqa: E402
+    chunk_config,
+    figure,
+    finish,
+    load,
+    provenance,
+    self_peak_rss_mb,
+)
 
 SYSTEMS = ("temperature", "spring_mass", "pendulum", "cartpole")
 
@@ -48,20 +55,12 @@ def child(system: str, controller_name: str, strategy: str, faults: int) -> dict
 
     jax.config.update("jax_enable_compilation_cache", False)
     from jaxtransfer import tasks
-    from jaxtransfer.experiments import SweepConfig, chunk_evaluator, controller
+    from jaxtransfer.experiments import chunk_evaluator, controller
     from jaxtransfer.experiments.runner import sweep_faults
 
     out = {"import_s": time.perf_counter() - start}
 
-    actuated = bool(tasks.make(system).system.actuator_states)
-    config = SweepConfig(
-        system=system,
-        controller=controller_name,
-        family="actuators" if actuated else "diagonal",
-        faults=faults,
-        chunk_size=faults,
-        **({"strategy": strategy} if controller_name == "lqr" else {}),
-    )
+    config = chunk_config(system, controller_name, strategy, faults)
     env = tasks.make(config.system, config.preset)
     start = time.perf_counter()
     context = jax.block_until_ready(

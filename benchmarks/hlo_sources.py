@@ -11,12 +11,17 @@ XLA compile):
 import argparse
 import collections
 import re
+import sys
+from pathlib import Path
 
 import numpy as np
 
 from jaxtransfer import tasks
-from jaxtransfer.experiments import SweepConfig, chunk_evaluator, controller
+from jaxtransfer.experiments import chunk_evaluator, controller
 from jaxtransfer.experiments.runner import sweep_faults
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import chunk_config  # noqa: E402
 
 _LOC = re.compile(r"^#(loc\d+) = loc\((.*)\)$", re.M)
 _FRAME = re.compile(r'"[^"]*jaxtransfer/([^"]*)":(\d+)')
@@ -47,21 +52,11 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--system", default="spacecraft")
     parser.add_argument("--controller", default="lqr")
-    parser.add_argument("--strategy", default="none", help="lqr and ppo only")
+    parser.add_argument("--strategy", default="none")
     parser.add_argument("--faults", type=int, default=2)
     parser.add_argument("--top", type=int, default=25)
     args = parser.parse_args()
-    actuated = bool(tasks.make(args.system).system.actuator_states)
-    family = "actuators" if actuated else "diagonal"
-    options = {} if args.controller == "mpc" else {"strategy": args.strategy}
-    config = SweepConfig(
-        system=args.system,
-        controller=args.controller,
-        family=family,
-        faults=args.faults,
-        chunk_size=args.faults,
-        **options,
-    )
+    config = chunk_config(args.system, args.controller, args.strategy, args.faults)
     env = tasks.make(config.system, config.preset)
     context = controller(args.controller).context(env, config, None)
     batch = (sweep_faults(config), np.arange(args.faults, dtype=np.int32))

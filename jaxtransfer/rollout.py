@@ -64,6 +64,33 @@ def as_stateful(policy: AnyPolicy) -> StatefulPolicy:
     )
 
 
+def map_action(source_policy: AnyPolicy, fn: Callable) -> AnyPolicy:
+    """The policy ``u = fn(extra, x, u_s)`` on top of ``u_s`` of ``source_policy``,
+    with params ``(source_params, extra)``. A plain source gives a plain policy; a
+    :class:`StatefulPolicy` (MPC) one with the same carry and period, ``fn`` applied
+    to each step's ``x``."""
+    if isinstance(source_policy, StatefulPolicy):
+
+        def act(policy_params, carry, state):
+            source_params, extra = policy_params
+            u_s, carry = source_policy.act(source_params, carry, state)
+            return fn(extra, state.x, u_s), carry
+
+        return StatefulPolicy(
+            init=lambda policy_params, state: source_policy.init(
+                policy_params[0], state
+            ),
+            act=act,
+            period=source_policy.period,
+        )
+
+    def policy(policy_params, x):
+        source_params, extra = policy_params
+        return fn(extra, x, source_policy(source_params, x))
+
+    return policy
+
+
 def episode_steps(env: Env, policy: AnyPolicy) -> int:
     """Steps of a scanned episode: ``episode_length`` rounded up to whole periods."""
     period = as_stateful(policy).period

@@ -18,7 +18,7 @@ from flax import struct
 
 from jaxtransfer import _checks, _linalg
 from jaxtransfer._linalg import broadcast_batch, matmul, matvec, matvec_columns
-from jaxtransfer.rollout import AnyPolicy, StatefulPolicy, batch_last
+from jaxtransfer.rollout import AnyPolicy, batch_last, map_action
 
 
 @struct.dataclass
@@ -112,28 +112,10 @@ def make_transformed_policy(source_policy: AnyPolicy) -> AnyPolicy:
     and period, the transform applied to each step's state ``x``. A batch of
     transforms (one per fault) is one ``vmap`` of the same function.
     """
-    if isinstance(source_policy, StatefulPolicy):
-
-        def act(policy_params, carry, state):
-            source_params, transform = policy_params
-            u_s, carry = source_policy.act(source_params, carry, state)
-            return apply(transform, state.x, u_s), carry
-
-        return StatefulPolicy(
-            init=lambda policy_params, state: source_policy.init(
-                policy_params[0], state
-            ),
-            act=act,
-            period=source_policy.period,
-        )
-
-    def transformed_policy(policy_params, x):
-        source_params, transform = policy_params
-        return apply(transform, x, source_policy(source_params, x))
-
+    policy = map_action(source_policy, apply)
     if getattr(source_policy, "batch_last", False):  # elementwise stays elementwise
-        batch_last(transformed_policy)
-    return transformed_policy
+        batch_last(policy)
+    return policy
 
 
 def mismatch_operator(A_s, B_s, A_t, B_t) -> jax.Array:

@@ -250,7 +250,8 @@ def test_plugin_sweeps_lqr_through_the_cli_and_writes_faults_csv(plant, tmp_path
 
 def test_plugin_sweeps_mpc_through_the_cli(plant, tmp_path):
     args = ["--system", "my_plant:MY_SYSTEM", "--controller", "mpc", "--faults", "3"]
-    assert main(["sweep", *args, "--chunk-size", "3", "--out", str(tmp_path)]) == 0
+    args += ["--strategy", "none", "--chunk-size", "3"]
+    assert main(["sweep", *args, "--out", str(tmp_path)]) == 0
     folder = tmp_path / "my_pendulum" / "mpc"
     _check_faults_csv(folder, 3, ("source", "transfer_identified", "oracle"))
 

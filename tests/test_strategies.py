@@ -138,8 +138,10 @@ def test_the_offline_gate_is_the_sweeps_gate(margin):
             returns.mean(-1, keepdims=True) + rng.normal(0, 0.5, (N, B))
         ).astype(np.float32)
         arrays[f"forecast_{c}"] = returns.mean(-1)
+    broken = np.arange(8)  # a non-finite model's forecasts: never chosen
+    arrays["forecast_executed_returns"][broken] = np.nan
 
-    def gate(i):
+    def gate(i, arrays=arrays):
         candidates = strategies.Forecast(
             returns=jnp.stack([arrays[f"forecast_{c}_returns"][i] for c in names[1:]]),
             draws=jnp.stack([arrays[f"forecast_{c}_draws"][i] for c in names[1:]]),
@@ -152,6 +154,9 @@ def test_the_offline_gate_is_the_sweeps_gate(margin):
 
     expected = [gate(i) for i in range(N)]
     assert len(set(expected)) > 1  # the margin decides on some faults
+    # On the broken faults the others compete as if executed forecast a disaster.
+    hopeless = arrays | {"forecast_executed_returns": np.full((N, K), -1e9)}
+    assert [expected[i] for i in broken] == [gate(i, hopeless) for i in broken]
     np.testing.assert_array_equal(safety.regate(arrays, margin), expected)
 
 
@@ -195,6 +200,43 @@ def test_a_sweep_with_every_strategy_records_forecasts_and_the_choice(tmp_path):
     row = table.splitlines()[2].split(" | ")
     selected = summary["strategies"]["selected_vs_source"]["harmful"]["rate"]
     assert row[0] == "| spring_mass" and row[7].startswith(f"{selected:.3f}")
+
+
+def test_mpc_runs_its_strategies_around_the_same_planner(tmp_path):
+    """MPC's candidates wrap its stateful planner. With one input its planned actions
+    lie in the box, so ``executed`` (the transform of the clipped action) is
+    ``plain``."""
+    from jaxtransfer.experiments import SweepConfig, run_sweep
+
+    config = SweepConfig(
+        system="spring_mass",
+        controller="mpc",
+        family="rotation_scale_random",
+        faults=4,
+        chunk_size=4,
+        bootstrap=2,
+        forecast_episodes=2,
+    )
+    summary = run_sweep(config, tmp_path, progress_fn=None)
+    with np.load(tmp_path / "spring_mass" / "mpc" / "arrays.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    np.testing.assert_allclose(
+        arrays["returns_executed"], arrays["returns_transfer_identified"], rtol=1e-5
+    )
+    assert "returns_refined" not in arrays and "forecast_refined" not in arrays
+    names = ["source", "transfer_identified", "executed", "nonlinear"]
+    names += ["certainty_equivalent"]
+    for i, c in enumerate(arrays["selected_choice"]):
+        np.testing.assert_array_equal(
+            arrays["returns_selected"][i], arrays[f"returns_{names[c + 1]}"][i]
+        )
+    assert np.all(np.isfinite(arrays["forecast_nonlinear_returns"]))
+    assert set(summary["strategies"]["forecasts"]) == {
+        "plain",
+        "executed",
+        "nonlinear",
+        "ce",
+    }
 
 
 def test_spearman_matches_scipy_with_ties():
@@ -331,7 +373,10 @@ def test_only_sweeps_with_strategies_carry_the_strategies_version(monkeypatch):
         "lqr, none": SweepConfig(
             system="spring_mass", controller="lqr", strategy="none"
         ),
-        "mpc": SweepConfig(system="spring_mass", controller="mpc"),
+        "mpc, all": SweepConfig(system="spring_mass", controller="mpc"),
+        "mpc, none": SweepConfig(
+            system="spring_mass", controller="mpc", strategy="none"
+        ),
         "ppo, all": SweepConfig(system="spring_mass", controller="ppo"),
         "ppo, none": SweepConfig(
             system="spring_mass", controller="ppo", strategy="none"
@@ -344,7 +389,7 @@ def test_only_sweeps_with_strategies_carry_the_strategies_version(monkeypatch):
     moved = {
         name for name, config in configs.items() if config.fingerprint() != before[name]
     }
-    assert moved == {"lqr, all", "lqr, plain", "ppo, all"}
+    assert moved == {"lqr, all", "lqr, plain", "mpc, all", "ppo, all"}
 
 
 def test_the_gates_settings_key_only_sweeps_that_run_strategies():
@@ -371,12 +416,15 @@ def test_all_means_the_strategies_a_controller_defines():
     assert candidates.chosen(config("lqr")) == strategies.STRATEGIES
     ppo = ("plain", "executed", "nonlinear", "refined", "selected")
     assert candidates.chosen(config("ppo")) == ppo
-    assert candidates.chosen(config("mpc")) == ()
+    mpc = ("plain", "executed", "nonlinear", "ce", "selected")
+    assert candidates.chosen(config("mpc")) == mpc
     assert candidates.chosen(config("ppo", "refined,plain")) == ("plain", "refined")
     with pytest.raises(ValueError, match="'ce' is not defined for the ppo controller"):
         config("ppo", "plain,ce")
-    with pytest.raises(ValueError, match="strategy applies to the lqr/ppo controller"):
-        config("mpc", "plain")
+    with pytest.raises(ValueError, match="'refined' is not defined for the mpc"):
+        config("mpc", "plain,refined")
+    with pytest.raises(ValueError, match="refine_steps applies to the lqr/ppo"):
+        SweepConfig(system="pendulum", controller="mpc", refine_steps=3)
 
 
 def test_steps_to_match_refined_on_hand_made_curves():

@@ -62,7 +62,7 @@ def _config(**overrides):
         faults=12,
         chunk_size=4,
     )
-    if overrides.get("controller", "lqr") == "lqr":
+    if overrides.get("controller", "lqr") in ("lqr", "mpc"):
         base["strategy"] = "none"
     return SweepConfig(**(base | overrides))
 
@@ -96,8 +96,8 @@ def test_interrupted_sweep_resumes_to_the_same_arrays(tmp_path):
     # The compute time counts the chunk the interrupted run made too; a chunk from
     # before compute times were recorded loads and counts as untimed.
     assert summary["chunk_compute_s"]["chunks_timed"] == 3
-    assert summary["chunk_compute_s"]["total"] > 0
     with np.load(chunks / "chunk_00000.npz") as data:
+        assert float(data["__seconds__"]) > 0  # the summary rounds to 10 ms
         old = {k: data[k] for k in data.files if k != "__seconds__"}
     np.savez(chunks / "chunk_00000.npz", **old)
     (resumed / "spring_mass" / "lqr" / "summary.json").unlink()  # not finished: load

@@ -4,7 +4,8 @@ for, and their candidates built from what the controller has on one fault.
 A controller lists the strategies it defines in ``Experiment.strategies`` and the
 :data:`OPTIONS` among its own; ``--strategy all`` means its list. The LQR experiment
 defines every one; PPO every one but ``ce`` (a re-design would be RL on the model);
-MPC none yet.
+MPC every one but ``refined`` (its gradient would run back through the planner's
+iLQR and box-QP iterations at every step of every episode).
 """
 
 import jax
@@ -74,6 +75,8 @@ def evaluate(
     params,
     realised: dict,
     ce: Candidate | None = None,
+    *,
+    clip: bool = True,
 ) -> dict:
     """The chosen strategies of one fault (``vmap`` it; see
     :func:`~jaxtransfer.experiments.strategies.run_strategies` for what it returns).
@@ -87,6 +90,7 @@ def evaluate(
             experiment's ``source`` and ``transfer_identified``), and of ``"ce"``
             where the controller has it.
         ce: the controller re-designed on the identified model, for ``ce``.
+        clip: whether the plant clips actions (MPC under the paper preset does not).
 
     ``executed``, ``nonlinear`` and ``refined`` transform ``u_s`` as the strategies'
     module docstring says; ``selected`` chooses among the others chosen.
@@ -155,6 +159,7 @@ def evaluate(
         key,
         gate_settings(config),
         noise,
+        clip=clip,
     )
     if "selected" not in names:
         out = {k: v for k, v in out.items() if "selected" not in k}

@@ -77,22 +77,22 @@ class SweepConfig:
     """``ppo``: also fine-tune ``pi_t^-`` and ``pi_t^+`` from the identified transform
     (Table II(b)); from the known one only otherwise."""
     strategy: str = "all"
-    """``lqr``, ``ppo``: the safe-adaptation strategies to evaluate, comma-separated
-    from ``plain, executed, nonlinear, ce, refined, selected`` (``ppo``: all but
-    ``ce``), ``all`` (those the controller defines) or ``none``
+    """The safe-adaptation strategies to evaluate, comma-separated from ``plain,
+    executed, nonlinear, ce, refined, selected`` (``ppo``: all but ``ce``; ``mpc``: all
+    but ``refined``), ``all`` (those the controller defines) or ``none``
     (``jaxtransfer.experiments.strategies``)."""
     forecast_episodes: int = 20
-    """``lqr``, ``ppo``: fresh initial states each strategy's forecast rolls out from."""
+    """Fresh initial states each strategy's forecast rolls out from."""
     bootstrap: int = 2
-    """``lqr``, ``ppo``: refits of the structured model on resampled buffer transitions, for
-    the forecasts' intervals."""
+    """Refits of the structured model on resampled buffer transitions, for the
+    forecasts' intervals."""
     gate_margin: float = 1.5
-    """``lqr``, ``ppo``: the gate deploys a candidate only if its forecast gain over ``pi_s``,
-    less ``gate_margin`` spreads, beats the tolerance (the default is tuned on seed 1:
+    """The gate deploys a candidate only if its forecast gain over ``pi_s``, less
+    ``gate_margin`` spreads, beats the tolerance (the default is tuned on seed 1:
     ``results/sweeps/gate_tuning/tuning.json``)."""
     forecast_width: float = 2.2
-    """``lqr``, ``ppo``: a forecast's interval is its mean -+ ``forecast_width`` sigma (tuned on
-    seed 1 to cover 90 % of realised returns)."""
+    """A forecast's interval is its mean -+ ``forecast_width`` sigma (tuned on seed 1 to
+    cover 90 % of realised returns)."""
     refine_steps: int = 5
     """``lqr``, ``ppo``: gradient steps of the ``refined`` strategy."""
     mpc_planner: str = "exact"
@@ -190,9 +190,7 @@ class SweepConfig:
         options = get_controller(self.controller).options
         runs_strategies = "strategy" in options and bool(candidates.chosen(self))
         if not runs_strategies:  # the strategies' settings change nothing
-            options = [
-                o for o in options if o == "strategy" or o not in candidates.OPTIONS
-            ]
+            options = [o for o in options if o not in candidates.OPTIONS]
         fields = {name: getattr(self, name) for name in (*COMMON_FIELDS, *options)}
         fields["results_version"] = RESULTS_VERSION
         if runs_strategies:

@@ -127,19 +127,12 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
     return out | adaptation.diagnostics(source) | adaptation.matrices()
 
 
-def summary(arrays: dict) -> dict:
-    """The strategies' entry (:func:`~jaxtransfer.experiments.safety.report`), where the
-    sweep ran them."""
-    entry = safety.report(arrays)
-    return {"strategies": entry} if entry else {}
-
-
 EXPERIMENT = Experiment(
     policies=POLICIES,
     context=context,
     per_fault=per_fault,
     options=STRATEGY_OPTIONS,
     strategies=strategies.STRATEGIES,
-    summary=summary,
+    summary=safety.summary,
     noise=True,
 )

@@ -8,7 +8,8 @@ the true target model) and ``certainty_equivalent`` (plan on the nominal model u
 the estimated fault). All five are the one transformed MPC policy with params
 ``(MPCModel, Transform)`` (``S = 0, M = I`` for the untransformed ones), so they run
 as one rollout ``vmap``-ped over their params and the compiled program holds one
-planner, not five.
+planner, not five. The safe-adaptation strategies (every one but ``refined``,
+:mod:`~jaxtransfer.experiments.candidates`) wrap the same planner.
 """
 
 import dataclasses
@@ -20,6 +21,7 @@ import jax.numpy as jnp
 
 from jaxtransfer.control.mpc import cost_matrix, make_mpc_policy, mpc_config, mpc_model
 from jaxtransfer.env import Env
+from jaxtransfer.experiments import candidates, safety, strategies
 from jaxtransfer.experiments.adaptation import adapt, source_model, start_states
 from jaxtransfer.experiments.base import CLASSICAL_POLICIES as POLICIES
 from jaxtransfer.experiments.base import Experiment
@@ -44,12 +46,22 @@ def _source_model(env: Env, config, C: jax.Array, x0s: jax.Array):
 
 
 def context(env: Env, config, folder: Path | None) -> dict:
-    """The evaluation states, the cost and the source models (nothing is saved)."""
+    """The evaluation, buffer and forecast states, the cost and the source models
+    (nothing is saved)."""
     del folder
     x0s, x0s_buffer = start_states(env, config)
     C = cost_matrix(env)
     source = _source_model(env, config, C, x0s_buffer[: config.source_episodes])
-    return {"x0s": x0s, "x0s_buffer": x0s_buffer, "C": C, "source": source}
+    x0s_forecast = strategies.forecast_states(
+        env, config.forecast_episodes, config.seed
+    )
+    return {
+        "x0s": x0s,
+        "x0s_buffer": x0s_buffer,
+        "x0s_forecast": x0s_forecast,
+        "C": C,
+        "source": source,
+    }
 
 
 def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -> dict:
@@ -96,6 +108,26 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
         "oracle_valid": ~out["diverged_oracle"],
         "certainty_equivalent_valid": adaptation.fault_hat_finite,
     }
+    if candidates.chosen(config):
+        realised = {
+            name: (returns[i], hit_bound[i])
+            for name, i in (("source", 0), ("plain", 2), ("ce", 4))
+        }
+        ce = strategies.Candidate(policy, models[4], realised["ce"])
+        out |= candidates.evaluate(
+            env,
+            config,
+            context,
+            fault,
+            index,
+            adaptation,
+            source,
+            policy,
+            nominal,
+            realised,
+            ce,
+            clip=settings.clip,
+        )
     return out | adaptation.diagnostics(source) | adaptation.matrices()
 
 
@@ -108,7 +140,9 @@ EXPERIMENT = Experiment(
     policies=POLICIES,
     context=context,
     per_fault=per_fault,
-    options=("mpc_planner",),
+    options=("mpc_planner", *(o for o in candidates.OPTIONS if o != "refine_steps")),
+    strategies=("plain", "executed", "nonlinear", "ce", "selected"),
     settings=settings,
+    summary=safety.summary,
     noise=True,
 )

@@ -44,6 +44,7 @@ def regate(arrays: dict, margin: float) -> np.ndarray:
     gains, draws = paired("returns"), paired("draws")
     sigma = np.sqrt(draws.var(-1) + gains.var(-1) / gains.shape[-1])
     lower = gains.mean(-1) - margin * sigma
+    lower = np.where(np.isfinite(lower), lower, -np.inf)
     best = lower.argmax(1)
     tau = metrics.tolerance(arrays["forecast_source"])
     return np.where(lower[np.arange(len(best)), best] > tau, best, -1)
@@ -135,6 +136,13 @@ def report(arrays: dict, margin: float | None = None) -> dict:
             "episodes": episodes,
         }
     return out
+
+
+def summary(arrays: dict) -> dict:
+    """A classical experiment's summary entry: ``{"strategies": report(arrays)}`` where
+    the sweep ran the strategies, else nothing."""
+    entry = report(arrays)
+    return {"strategies": entry} if entry else {}
 
 
 def coverage_at(arrays: dict, width: float) -> dict[str, float]:

@@ -40,7 +40,7 @@ from jaxtransfer.control.ilqr import box_qp
 from jaxtransfer.env import Env, sample_initial_states
 from jaxtransfer.faults import Fault
 from jaxtransfer.identify import fit_fault_core
-from jaxtransfer.rollout import AnyPolicy, Trajectory, episode_return
+from jaxtransfer.rollout import AnyPolicy, Trajectory, episode_return, map_action
 from jaxtransfer.transform import Transform, apply
 
 CANDIDATES = ("plain", "executed", "nonlinear", "ce", "refined")
@@ -58,17 +58,13 @@ forecast states drew from stream 2 and fault ``i``'s bootstrap from
 ``fold_in(key(seed), i)``, keys other streams use)."""
 
 
-def make_executed_policy(source_policy: AnyPolicy, limit: float) -> Callable:
-    """``u = S x + M clip(u_s)`` with params ``(source_params, Transform)`` (plain
-    source policies; one input: the closed form, several: box allocation needs the
-    model, see :func:`make_allocation_policy`)."""
-
-    def policy(policy_params, x):
-        source_params, transform = policy_params
-        u_s = jnp.clip(source_policy(source_params, x), -limit, limit)
-        return apply(transform, x, u_s)
-
-    return policy
+def make_executed_policy(source_policy: AnyPolicy, limit: float) -> AnyPolicy:
+    """``u = S x + M clip(u_s)`` with params ``(source_params, Transform)`` (one input:
+    the closed form; several: box allocation needs the model, see
+    :func:`make_allocation_policy`)."""
+    return map_action(
+        source_policy, lambda t, x, u_s: apply(t, x, jnp.clip(u_s, -limit, limit))
+    )
 
 
 class Allocation(NamedTuple):
@@ -81,14 +77,13 @@ class Allocation(NamedTuple):
     B_t: jax.Array
 
 
-def make_allocation_policy(source_policy: AnyPolicy, limit: float) -> Callable:
+def make_allocation_policy(source_policy: AnyPolicy, limit: float) -> AnyPolicy:
     """``executed`` for several inputs: ``u = argmin_{|u| <= limit} ||B_t u - r||^2``,
     ``r = (A_s - A_t) x + B_s clip(u_s)``, by the projected-Newton box QP; params
     ``(source_params, Allocation)``."""
 
-    def policy(policy_params, x):
-        source_params, model = policy_params
-        u_s = jnp.clip(source_policy(source_params, x), -limit, limit)
+    def allocate(model: Allocation, x, u_s):
+        u_s = jnp.clip(u_s, -limit, limit)
         r = (model.A_s - model.A_t) @ x + model.B_s @ u_s
         H = model.B_t.T @ model.B_t + 1e-8 * jnp.eye(model.B_t.shape[1])
         u, _ = box_qp(
@@ -96,10 +91,10 @@ def make_allocation_policy(source_policy: AnyPolicy, limit: float) -> Callable:
         )
         return u
 
-    return policy
+    return map_action(source_policy, allocate)
 
 
-def make_nonlinear_policy(env: Env, source_policy: AnyPolicy) -> Callable:
+def make_nonlinear_policy(env: Env, source_policy: AnyPolicy) -> AnyPolicy:
     """``u = (F_B g(x))^+ ((I - F_A) f(x) + g(x) u_s)`` with params ``(source_params,
     Fault)``; the pseudo-inverse of the ``(n, m)`` matrix ``F_B g(x)`` by its Gram
     matrix (zero where ``F_B g(x)`` vanishes), solved by an unrolled Cholesky for
@@ -107,9 +102,7 @@ def make_nonlinear_policy(env: Env, source_policy: AnyPolicy) -> Callable:
     chunk program hung on XLA:CPU (docs/safety.md)."""
     system, params = env.system, env.system.nominal_params
 
-    def policy(policy_params, x):
-        source_params, fault = policy_params
-        u_s = source_policy(source_params, x)
+    def reallocate(fault: Fault, x, u_s):
         g = system.input_field(params, x)
         want = (jnp.eye(x.shape[-1], dtype=x.dtype) - fault.F_A) @ system.drift(
             params, x
@@ -127,7 +120,7 @@ def make_nonlinear_policy(env: Env, source_policy: AnyPolicy) -> Callable:
             u = jnp.stack(cholesky_solve(factor, list(rhs)))
         return jnp.where(scale > 0, u, 0.0 * u_s)
 
-    return policy
+    return map_action(source_policy, reallocate)
 
 
 def structured_estimate(env: Env, buffer: Trajectory, weights: jax.Array | None = None):
@@ -244,14 +237,17 @@ def forecast(
     models: Fault,
     x0s: jax.Array,
     keys: jax.Array | None = None,
+    *,
+    clip: bool = True,
 ) -> Forecast:
     """Roll ``policy`` out from ``x0s: (K, n)`` on the nominal system under each of
     ``models`` (a ``Fault`` batch ``(1 + B, n, n)``: the main fit, then the
     bootstrap refits), with the action limit and the task's reward: a
     :class:`Forecast`. Under a noisy preset the model has the preset's noise, drawn
-    from ``keys: (K,)``, the same for every model."""
+    from ``keys: (K,)``, the same for every model. ``clip``: as the plant applies
+    actions (:func:`~jaxtransfer.rollout.episode_return`)."""
     run = lambda model, x0, key: episode_return(  # noqa: E731
-        env, policy, policy_params, model, x0, key=key
+        env, policy, policy_params, model, x0, clip=clip, key=key
     )[0]
     per_model = lambda model: jax.vmap(run, (None, 0, 0))(model, x0s, keys)  # noqa: E731
     returns = jax.vmap(per_model)(models)
@@ -281,13 +277,15 @@ def select(
     whose paired lower bound ``gain - margin * sigma`` is best, where ``gain`` is the
     forecast mean gain over ``pi_s`` on the same fresh states and ``sigma^2`` is the
     bootstrap variance of the paired gain plus its sampling variance over the ``K``
-    states; ``-1`` (keep ``pi_s``) unless that bound beats ``tolerance(mean_s)``."""
+    states; ``-1`` (keep ``pi_s``) unless that bound beats ``tolerance(mean_s)``. A
+    candidate whose bound is not finite (a non-finite model) is never chosen."""
     gains = candidates.returns - source.returns[None]  # (C, K) paired per state
     K = gains.shape[-1]
     gain = gains.mean(-1)
     model = jnp.var(candidates.draws - source.draws[None], axis=-1)
     sigma = jnp.sqrt(model + jnp.var(gains, -1) / K)
     lower = gain - margin * sigma
+    lower = jnp.where(jnp.isfinite(lower), lower, -jnp.inf)
     best = jnp.argmax(lower)
     return jnp.where(lower[best] > tolerance(source.mean), best, -1)
 
@@ -345,12 +343,15 @@ def run_strategies(
     key: jax.Array,
     gate: GateSettings,
     noise: tuple[jax.Array, jax.Array] | None = None,
+    *,
+    clip: bool = True,
 ) -> dict[str, jax.Array]:
     """Evaluate, forecast and gate the ``candidates`` on one fault (``vmap`` it).
 
     ``key`` draws the bootstrap; ``noise``, under a noisy preset, is ``(keys: (E,),
     keys: (K,))``: the noise of the evaluation episodes (those the experiment's own
-    policies met) and of the forecasts.
+    policies met) and of the forecasts. ``clip``: whether the plant clips actions to
+    its limit, in the evaluations and the forecasts alike.
 
     Returns:
         per candidate without a ``realised`` evaluation, ``returns_<name>: (E,)`` and
@@ -371,7 +372,7 @@ def run_strategies(
         if candidate.realised is not None:
             return candidate.realised
         run = lambda x0, k: episode_return(  # noqa: E731
-            env, candidate.policy, candidate.params, fault, x0, key=k
+            env, candidate.policy, candidate.params, fault, x0, clip=clip, key=k
         )
         returns, hit = jax.vmap(run)(x0s, eval_keys)
         return returns, hit.any()
@@ -390,7 +391,13 @@ def run_strategies(
     forecasts, realised = {}, {}
     for name, candidate in {"source": source, **candidates}.items():
         forecasts[name] = forecast(
-            env, candidate.policy, candidate.params, models, x0s_forecast, forecast_keys
+            env,
+            candidate.policy,
+            candidate.params,
+            models,
+            x0s_forecast,
+            forecast_keys,
+            clip=clip,
         )
         low, high = interval(forecasts[name], episodes, gate.width)
         out |= {
