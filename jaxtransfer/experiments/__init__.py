@@ -6,7 +6,7 @@
   Experiment`), registered below;
 - :mod:`~jaxtransfer.experiments.strategies`: the safe-adaptation strategies, their
   forecast and the gate; :mod:`~jaxtransfer.experiments.candidates`: which of them a
-  sweep runs and their candidates from what a controller has (LQR and PPO);
+  sweep runs and their candidates from what a controller has (LQR, MPC and PPO);
 - :mod:`~jaxtransfer.experiments.runner`: the resumable sweep (chunks, fingerprint,
   progress, devices, hosts); :mod:`~jaxtransfer.experiments.summary`: its summary;
 - :mod:`~jaxtransfer.experiments.paper`: a controller's ``per_fault`` on the paper's

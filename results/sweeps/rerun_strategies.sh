@@ -3,13 +3,14 @@
 # current STRATEGIES_VERSION (docs/safety.md), in the order their inputs need: the
 # seed-1 tuning sweeps, the gate tuned on them, the seed-0 evaluation sweeps under that
 # gate, then the buffer study; then the sweeps the strategies had not run on: the
-# spacecraft's actuator faults (LQR) and PPO. Each command is its folder's README
+# spacecraft's actuator faults (LQR), PPO and MPC. Each command is its folder's README
 # command; chunks resume and a finished sweep is not recomputed (its summary.json
 # records its fingerprint), so rerunning this script after a kill continues where it
 # stopped (commit the unfinished sweep's chunk folder with `git add -f` if a session
 # may end first). Steps 1-4 take about 1.5 h on the 2-core development machine (step 3
 # took 27 min and step 4 10 min at commit 9412ada, sharing the cores with the tests);
-# step 5 more (the spacecraft's strategies compile for tens of minutes).
+# step 5 more: about 3 s per fault for the spacecraft's strategies and for MPC's (so
+# 1024 faults a cell there), after minutes of compiling.
 # `DRY=echo bash results/sweeps/rerun_strategies.sh` prints the commands instead. Not covered: the LQR pairs of rotation_scale_random,
 # whose folder also holds MPC sweeps (rerun them as its README says). `--system all`
 # in the older READMEs meant these four systems; it now includes the spacecraft.
@@ -72,11 +73,15 @@ sweep --system $TWO "${EVAL[@]}" --family rotation_scale_random --preset noisy $
 # 4. How much data: the buffer study.
 $DRY "$BIN/python" -m jaxtransfer.experiments.buffer_study --out $S/buffer_study
 
-# 5. Where the strategies had not run: several inputs (the spacecraft), and PPO.
+# 5. Where the strategies had not run: several inputs (the spacecraft), PPO and MPC.
 # shellcheck disable=SC2086
-sweep --system spacecraft "${EVAL[@]}" --family actuators $CLEAN \
-    --out $S/safe_adaptation/actuators
+sweep --system spacecraft --controller lqr --faults 1024 --buffer-episodes 1 \
+    --family actuators $CLEAN --out $S/safe_adaptation/actuators
 # shellcheck disable=SC2086
 sweep --system $TWO --controller ppo --faults 1024 --buffer-episodes 1 \
     --family rotation_scale_random --finetune-budget-scale 0.25 --chunk-size 256 \
     $CLEAN --workers 2 --out $S/safe_adaptation_ppo/rotation_scale_random
+# shellcheck disable=SC2086
+sweep --system $TWO --controller mpc --faults 1024 --buffer-episodes 1 \
+    --family rotation_scale_random --chunk-size 128 $CLEAN \
+    --out $S/safe_adaptation_mpc/rotation_scale_random
