@@ -183,7 +183,17 @@ def estimate_fault(A_s, B_s, A_t, B_t) -> Fault:
 
 
 def fit_fault_core(
-    system, params, x, u, x_next, valid, dt, integrator, state_bound, weights=None
+    system,
+    params,
+    x,
+    u,
+    x_next,
+    valid,
+    dt,
+    integrator,
+    state_bound,
+    weights=None,
+    rcond: float = RCOND,
 ):
     """The structured fault fit (no checks; jit/vmap-safe): ``(Fault, FitDiagnostics)``.
 
@@ -195,7 +205,10 @@ def fit_fault_core(
     (those multiplying a field component that is always zero) stay nominal. Rows that
     jump by more than pi (an angle wrapped) or reach ``state_bound`` are left out;
     ``weights: (E, T)``, if given, counts each transition that many times (a
-    bootstrap resample).
+    bootstrap resample). Singular values of the regressors below ``rcond`` times the
+    largest are cut: under sensor noise a closed-loop buffer near the origin leaves
+    directions that mostly the noise excites, and a larger cut than the default's
+    float32 precision keeps them nominal (``benchmarks/structured_fit_noise.py``).
     """
     n = x.shape[-1]
     dtype = x.dtype
@@ -225,7 +238,7 @@ def fit_fault_core(
         nominal = (f_reg + gu_reg).astype(jnp.float64)
         Y = (y.astype(jnp.float64) - nominal) * w  # the deviation's target
         U, s, Vt = jnp.linalg.svd(Phi, full_matrices=False)
-        keep = s > RCOND * s[0]
+        keep = s > rcond * s[0]
         s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
         delta = Vt.T @ (s_inv[:, None] * (U.T @ Y))  # (2n, n): Y ~ Phi delta
         eye = jnp.eye(n, dtype=jnp.float64)

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from jaxtransfer import linearize, make, no_fault
 from jaxtransfer.env import initial_states
 from jaxtransfer.identify import estimate_fault, fit_linear, fit_linear_batched
-from jaxtransfer.rollout import rollout
+from jaxtransfer.rollout import noise_keys, rollout
 
 
 def euler_data(A, B, T, dt, rng):
@@ -169,3 +169,49 @@ def test_structured_fit_recovers_the_fault(name, preset):
         np.asarray(estimate.F_B)[:, unseen], np.eye(n)[:, unseen], atol=1e-6
     )
     assert int(info.rank) == n + int(np.sum(~unseen))
+
+
+def test_a_larger_cut_off_trades_noise_free_accuracy_for_noise_robustness():
+    """pi_s's closed-loop buffers on the noisy cart-pole stay near the origin, where
+    sensor noise is comparable with the regressors: at the default cut-off the
+    structured fit of F_A is far off, a cut-off of 1e-3 keeps the directions the noise
+    dominates nominal; without noise the default is the more accurate."""
+    from jaxtransfer.control import linear_feedback, lqr
+    from jaxtransfer.env import held_out_states
+    from jaxtransfer.experiments.adaptation import episodes
+    from jaxtransfer.faults import sample
+    from jaxtransfer.identify import RCOND, fit_fault_core
+
+    faults = sample("diagonal", 4, 16, 0)
+
+    def median_errors(preset):
+        """``{rcond: median ||F_A_hat - F_A||}`` over the faults."""
+        env = make("cartpole", preset)
+        K_s, _, _ = lqr(*linearize(env.system), env.Q, env.R)
+        x0s = held_out_states(env, 5, 0)
+
+        def estimates(fault, index):
+            keys = noise_keys(env, 0, "buffer", 5, index)
+            runs = episodes(env, linear_feedback, K_s, fault, x0s, keys=keys)
+            data = (runs.x, runs.u, runs.x_next, runs.valid, env.dt, env.integrator)
+            return [
+                fit_fault_core(
+                    env.system,
+                    env.system.nominal_params,
+                    *data,
+                    env.state_bound,
+                    rcond=rcond,
+                )[0].F_A
+                for rcond in (RCOND, 1e-3)
+            ]
+
+        F_As = jax.jit(jax.vmap(estimates))(faults, jnp.arange(16))
+        return [
+            np.median(np.linalg.norm(np.asarray(F_A - faults.F_A), axis=(-2, -1)))
+            for F_A in F_As
+        ]
+
+    default, larger = median_errors("noisy")
+    assert larger < 0.1 * default, (default, larger)
+    default, larger = median_errors("clean")
+    assert default < 0.1 * larger, (default, larger)
