@@ -9,7 +9,8 @@ the sweep's keys and states, and fits each one at several relative cut-offs ``rc
 (the default, :data:`~jaxtransfer.identify.RCOND`, is float32's precision). It reports,
 per system, preset and buffer, the median relative errors over faults that
 ``buffer_study`` reports, ``||F_A_hat - F_A|| / ||F_A||`` and ``||(F_B_hat - F_B) B_s||
-/ ||F_B B_s||``, with 95 % bootstrap intervals:
+/ ||F_B B_s||`` (not defined where an actuator is lost, ``B_t = 0``: those faults are
+counted), with 95 % bootstrap intervals:
 
     python benchmarks/structured_fit_noise.py --faults 256 \\
         --out results/benchmarks/structured_fit_noise.json
@@ -72,6 +73,7 @@ def fit_errors(system: str, preset: str, family: str, faults: int, buffer: int):
     _, B_s = linearize(env.system)
     B_s = np.asarray(B_s, np.float64)
     F_A, B_t = np.asarray(batch.F_A, np.float64), np.asarray(batch.F_B) @ B_s
+    B_t_norm = np.linalg.norm(B_t, axis=(-2, -1))
     estimates = jax.jit(jax.vmap(per_fault))(batch, np.arange(faults))
     out = {}
     for rcond, estimate in zip(CUT_OFFS, estimates, strict=True):
@@ -79,8 +81,9 @@ def fit_errors(system: str, preset: str, family: str, faults: int, buffer: int):
         B_err = np.linalg.norm(np.asarray(estimate.F_B) @ B_s - B_t, axis=(-2, -1))
         out[f"{rcond:g}"] = {
             "F_A": metrics.median(A_err / np.linalg.norm(F_A, axis=(-2, -1))),
-            "B_t": metrics.median(B_err / np.linalg.norm(B_t, axis=(-2, -1))),
+            "B_t": metrics.median(B_err[B_t_norm > 0] / B_t_norm[B_t_norm > 0]),
         }
+    out["excluded_from_B_t"] = {"B_t = 0 (actuator lost)": int((B_t_norm == 0).sum())}
     return out
 
 
@@ -114,8 +117,9 @@ def main(argv: list[str] | None = None) -> dict:
                 print(
                     cell,
                     *(
-                        f"{rcond}: F_A {e['F_A']['median']:.3g} B_t {e['B_t']['median']:.3g}"
-                        for rcond, e in errors.items()
+                        f"{rcond:g}: F_A {errors[f'{rcond:g}']['F_A']['median']:.3g}"
+                        f" B_t {errors[f'{rcond:g}']['B_t']['median']:.3g}"
+                        for rcond in CUT_OFFS
                     ),
                     sep="  ",
                     flush=True,
