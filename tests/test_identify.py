@@ -185,7 +185,8 @@ def test_a_larger_cut_off_trades_noise_free_accuracy_for_noise_robustness():
     faults = sample("diagonal", 4, 16, 0)
 
     def median_errors(preset):
-        """``{rcond: median ||F_A_hat - F_A||}`` over the faults."""
+        """Median ``||F_A_hat - F_A||`` over the faults at the default cut-off and
+        at 1e-3."""
         env = make("cartpole", preset)
         K_s, _, _ = lqr(*linearize(env.system), env.Q, env.R)
         x0s = held_out_states(env, 5, 0)

@@ -52,6 +52,22 @@ def chosen(config) -> tuple[str, ...]:
     return tuple(s for s in defined if s in config.strategy.split(","))
 
 
+def classical_realised(returns: jax.Array, diverged: jax.Array) -> dict:
+    """``realised`` for :func:`evaluate` from a classical experiment's evaluation of
+    its five policies (``base.CLASSICAL_POLICIES``): ``returns: (5, E)``, ``diverged:
+    (5,)``."""
+    from jaxtransfer.experiments.base import CLASSICAL_POLICIES
+
+    return {
+        strategy: (returns[i], diverged[i])
+        for strategy, i in (
+            ("source", CLASSICAL_POLICIES.index("source")),
+            ("plain", CLASSICAL_POLICIES.index("transfer_identified")),
+            ("ce", CLASSICAL_POLICIES.index("certainty_equivalent")),
+        )
+    }
+
+
 def gate_settings(config) -> GateSettings:
     """The :class:`~jaxtransfer.experiments.strategies.GateSettings` of a sweep's
     config."""

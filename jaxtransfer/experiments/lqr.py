@@ -106,10 +106,7 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
         "certainty_equivalent_valid": stabilising[1],
     }
     if candidates.chosen(config):
-        realised = {
-            name: (returns[i], hit_bound[i])
-            for name, i in (("source", 0), ("plain", 2), ("ce", 4))
-        }
+        realised = candidates.classical_realised(returns, hit_bound)
         ce = strategies.Candidate(linear_feedback, K_design[1], realised["ce"])
         out |= candidates.evaluate(
             env,
