@@ -9,8 +9,9 @@
 # stopped (commit the unfinished sweep's chunk folder with `git add -f` if a session
 # may end first). Steps 1-4 take about 1.5 h on the 2-core development machine (step 3
 # took 27 min and step 4 10 min at commit 9412ada, sharing the cores with the tests);
-# step 5 more: about 3 s per fault for the spacecraft's strategies and for MPC's (so
-# 1024 faults a cell there), after minutes of compiling.
+# step 5 more: 10 min for the spacecraft's strategies (whose chunk program can hang
+# on XLA:CPU, docs/safety.md: kill it and rerun to resume), 2 h for PPO's and
+# 80 min for MPC's (1024 faults a cell there).
 # `DRY=echo bash results/sweeps/rerun_strategies.sh` prints the commands instead. Not covered: the LQR pairs of rotation_scale_random,
 # whose folder also holds MPC sweeps (rerun them as its README says). `--system all`
 # in the older READMEs meant these four systems; it now includes the spacecraft.
