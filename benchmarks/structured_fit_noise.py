@@ -30,7 +30,8 @@ from jaxtransfer.control import linear_feedback
 from jaxtransfer.experiments import SweepConfig, lqr
 from jaxtransfer.experiments.adaptation import episodes
 from jaxtransfer.experiments.runner import sweep_faults
-from jaxtransfer.identify import RCOND, fit_fault_core
+from jaxtransfer.experiments.strategies import structured_estimate
+from jaxtransfer.identify import RCOND
 from jaxtransfer.rollout import noise_keys
 from jaxtransfer.systems.base import linearize
 
@@ -58,17 +59,7 @@ def fit_errors(system: str, preset: str, family: str, faults: int, buffer: int):
     def per_fault(fault, index):
         keys = noise_keys(env, config.seed, "buffer", buffer, index)
         runs = episodes(env, linear_feedback, context["K_s"], fault, starts, keys=keys)
-        data = (runs.x, runs.u, runs.x_next, runs.valid, env.dt, env.integrator)
-        return [
-            fit_fault_core(
-                env.system,
-                env.system.nominal_params,
-                *data,
-                env.state_bound,
-                rcond=rcond,
-            )[0]
-            for rcond in CUT_OFFS
-        ]
+        return [structured_estimate(env, runs, rcond=rcond)[0] for rcond in CUT_OFFS]
 
     _, B_s = linearize(env.system)
     B_s = np.asarray(B_s, np.float64)

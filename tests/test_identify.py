@@ -179,8 +179,9 @@ def test_a_larger_cut_off_trades_noise_free_accuracy_for_noise_robustness():
     from jaxtransfer.control import linear_feedback, lqr
     from jaxtransfer.env import held_out_states
     from jaxtransfer.experiments.adaptation import episodes
+    from jaxtransfer.experiments.strategies import structured_estimate
     from jaxtransfer.faults import sample
-    from jaxtransfer.identify import RCOND, fit_fault_core
+    from jaxtransfer.identify import RCOND
 
     faults = sample("diagonal", 4, 16, 0)
 
@@ -194,15 +195,8 @@ def test_a_larger_cut_off_trades_noise_free_accuracy_for_noise_robustness():
         def estimates(fault, index):
             keys = noise_keys(env, 0, "buffer", 5, index)
             runs = episodes(env, linear_feedback, K_s, fault, x0s, keys=keys)
-            data = (runs.x, runs.u, runs.x_next, runs.valid, env.dt, env.integrator)
             return [
-                fit_fault_core(
-                    env.system,
-                    env.system.nominal_params,
-                    *data,
-                    env.state_bound,
-                    rcond=rcond,
-                )[0].F_A
+                structured_estimate(env, runs, rcond=rcond)[0].F_A
                 for rcond in (RCOND, 1e-3)
             ]
 

@@ -39,7 +39,7 @@ from jaxtransfer._linalg import cholesky_factor, cholesky_solve, entries
 from jaxtransfer.control.ilqr import box_qp
 from jaxtransfer.env import Env, sample_initial_states
 from jaxtransfer.faults import Fault
-from jaxtransfer.identify import fit_fault_core
+from jaxtransfer.identify import RCOND, fit_fault_core
 from jaxtransfer.rollout import AnyPolicy, Trajectory, episode_return, map_action
 from jaxtransfer.transform import Transform, apply
 
@@ -123,10 +123,15 @@ def make_nonlinear_policy(env: Env, source_policy: AnyPolicy) -> AnyPolicy:
     return map_action(source_policy, reallocate)
 
 
-def structured_estimate(env: Env, buffer: Trajectory, weights: jax.Array | None = None):
+def structured_estimate(
+    env: Env,
+    buffer: Trajectory,
+    weights: jax.Array | None = None,
+    rcond: float = RCOND,
+):
     """``(Fault, FitDiagnostics)``: the structured fit of ``buffer: (E, T, ...)``;
     ``weights: (E, T)`` counts each transition (a bootstrap resample), ``None`` takes
-    each valid one once."""
+    each valid one once; ``rcond``: the fit's singular-value cut-off."""
     return fit_fault_core(
         env.system,
         env.system.nominal_params,
@@ -138,6 +143,7 @@ def structured_estimate(env: Env, buffer: Trajectory, weights: jax.Array | None 
         env.integrator,
         env.state_bound,
         weights,
+        rcond,
     )
 
 
