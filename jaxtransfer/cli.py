@@ -258,6 +258,14 @@ def _parser() -> argparse.ArgumentParser:
         "multi-host striping on one machine; the recommended way to use several CPU "
         "cores: give the sweep at least as many chunks); default 1",
     )
+    sweep.add_argument(
+        "--pin-workers",
+        action="store_true",
+        help="with --workers: pin worker k to CPU k (mod the CPUs this process may "
+        "use). A one-CPU process runs jaxlib's batched LAPACK kernels inline; two "
+        "threads can deadlock in them (docs/safety.md), which the spacecraft's "
+        "strategies sweep meets. Unpinned workers are faster otherwise",
+    )
     sweep.add_argument("--worker", help=argparse.SUPPRESS)  # K/N, set by --workers
     _add_out(sweep, "results/sweeps/<family>")
     _add_cache_option(sweep)

@@ -253,3 +253,23 @@ def fit_fault_core(
             residual=residual.astype(dtype),
         )
     return fault, diagnostics
+
+
+def structural_rank(system, params, rcond: float = RCOND) -> int:
+    """The largest rank the regressors ``[f(x), g(x) u]`` of :func:`fit_fault_core`
+    can reach: their rank on ``8 n`` generic states and inputs (uniform in ``[-1,
+    1]``, seed 0), in float64 on the host (eagerly, also inside a trace). Columns
+    that are always zero (a field component that vanishes everywhere) or always a
+    combination of others (the spacecraft's spin, a sum of its thrust states) keep it
+    below ``2 n``; a buffer whose fit has a lower rank leaves some of the fault's
+    directions at their nominal values, undetermined by the data."""
+    n, m = system.state_dim, system.action_dim
+    rng = np.random.default_rng(0)
+    rows = []
+    with jax.ensure_compile_time_eval():
+        for x, u in zip(rng.uniform(-1, 1, (8 * n, n)), rng.uniform(-1, 1, (8 * n, m))):
+            x, u = jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)
+            f, g = system.drift(params, x), system.input_field(params, x)
+            rows.append(np.concatenate([np.asarray(f), np.asarray(g @ u)]))
+    s = np.linalg.svd(np.asarray(rows, np.float64), compute_uv=False)
+    return int(np.sum(s > rcond * s[0]))

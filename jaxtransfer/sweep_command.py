@@ -89,6 +89,8 @@ def sweep(args: argparse.Namespace, command: str) -> None:
     if args.workers > 1 and (args.distributed or args.devices > 1):
         other = "--distributed" if args.distributed else "--devices"
         raise ValueError(f"--workers does not combine with {other}")
+    if args.pin_workers and args.workers == 1:
+        raise ValueError("--pin-workers applies only with --workers 2 or more")
     # Both must precede any JAX operation in the process (a plugin's check runs some):
     # after one, --devices gets too few devices and --distributed fails.
     if args.devices > 1:  # host devices on CPU
@@ -117,7 +119,7 @@ def sweep(args: argparse.Namespace, command: str) -> None:
     record_out(out, own)  # now, so that a sweep killed after one pair resumes here
     commit = _io.git_commit()  # the code this process loaded, not the tree at the end
     if args.workers > 1:
-        _run_workers(args.workers, configs, out, args.argv)
+        _run_workers(args.workers, configs, out, args.argv, args.pin_workers)
     else:
         if args.worker is not None:  # one of the --workers processes
             index, count = (int(v) for v in args.worker.split("/"))
@@ -144,21 +146,25 @@ def sweep(args: argparse.Namespace, command: str) -> None:
         f"# Sweep: {args.family}\n\nCommand: `{command}` (preset {args.preset}, seed "
         f"{args.seed}); commit {commit}; {jax.device_count()} "
         f"{jax.default_backend()} device(s)"
-        f"{f', {args.workers} worker processes' if args.workers > 1 else ''}. "
+        f"{f', {args.workers} worker processes' if args.workers > 1 else ''}"
+        f"{' pinned to one CPU each' if args.pin_workers else ''}. "
         "Regenerate the figures with "
         f"`jaxtransfer plot {out}`.\n\n{table}",
     )
     print(table)
 
 
-def _run_workers(count: int, configs: list, out: Path, argv: list[str]) -> None:
+def _run_workers(
+    count: int, configs: list, out: Path, argv: list[str], pin: bool = False
+) -> None:
     """Run the sweep in ``count`` local worker processes and wait for them.
 
     Worker ``k`` reruns this command with ``--worker k/count``: it computes the chunks
     ``i`` with ``i % count == k`` of every sweep (``run_sweep``'s striping, as hosts
     do), worker 0 waits for the others' chunk files and writes each sweep's arrays and
-    summary. Each gets one XLA thread (:data:`WORKER_XLA_FLAGS`). This process only
-    waits, then draws the figures; if a worker fails the others are stopped.
+    summary. Each gets one XLA thread (:data:`WORKER_XLA_FLAGS`) and, with ``pin``,
+    one CPU (the ``k``-th of those this process may use, cyclically). This process
+    only waits, then draws the figures; if a worker fails the others are stopped.
 
     Raises:
         ValueError: naming the worker that failed, with the end of its error output.
@@ -183,12 +189,18 @@ def _run_workers(count: int, configs: list, out: Path, argv: list[str]) -> None:
             stack.enter_context(open(Path(logs) / f"worker_{k}.log", "w"))
             for k in range(1, count)
         ]
+        cpus = sorted(os.sched_getaffinity(0))
         workers = [
             subprocess.Popen(
                 [*base, "--worker", f"{k}/{count}", "--out", str(out)],
                 env=env,
                 stdout=subprocess.DEVNULL,
                 stderr=None if k == 0 else files[k - 1],
+                preexec_fn=(
+                    (lambda cpu=cpus[k % len(cpus)]: os.sched_setaffinity(0, {cpu}))
+                    if pin
+                    else None
+                ),
             )
             for k in range(count)
         ]
@@ -216,11 +228,14 @@ def _run_workers(count: int, configs: list, out: Path, argv: list[str]) -> None:
 
 
 def _without_workers(argv: list[str]) -> list[str]:
-    """``argv`` without ``--workers N`` (``--workers=N``) and ``--out DIR``."""
+    """``argv`` without ``--workers N`` (``--workers=N``), ``--pin-workers`` and ``--out
+    DIR``."""
     kept, skip = [], False
     for arg in argv:
         if skip:
             skip = False
+            continue
+        if arg == "--pin-workers":
             continue
         if arg in ("--workers", "--out"):
             skip = True

@@ -10,7 +10,12 @@ from hypothesis import strategies as st
 
 from jaxtransfer import linearize, make, no_fault
 from jaxtransfer.env import initial_states
-from jaxtransfer.identify import estimate_fault, fit_linear, fit_linear_batched
+from jaxtransfer.identify import (
+    estimate_fault,
+    fit_linear,
+    fit_linear_batched,
+    structural_rank,
+)
 from jaxtransfer.rollout import noise_keys, rollout
 
 
@@ -169,6 +174,40 @@ def test_structured_fit_recovers_the_fault(name, preset):
         np.asarray(estimate.F_B)[:, unseen], np.eye(n)[:, unseen], atol=1e-6
     )
     assert int(info.rank) == n + int(np.sum(~unseen))
+    assert int(info.rank) == structural_rank(env.system, params)
+
+
+@pytest.mark.parametrize(
+    "name, expected",
+    [
+        ("temperature", 2),
+        ("spring_mass", 3),
+        ("pendulum", 3),
+        ("cartpole", 6),
+        ("spacecraft", 13),
+    ],
+)
+def test_the_structural_rank_counts_the_regressors_data_can_tell_apart(name, expected):
+    """The counts by hand: the fields' components that are not always zero (the
+    spacecraft's 10 drift and 4 input rows), less those always a combination of
+    others (its spin, a sum of its thrust states). Checked on the NumPy reference
+    fields too: ``f(x)`` is the field at ``u = 0``, ``F_A = I``; ``g(x) u`` the field
+    at ``F_A = 0``."""
+    from numpy_reference import FIELDS
+
+    from jaxtransfer.identify import RCOND
+
+    env = make(name, "clean")
+    n, m = env.system.state_dim, env.system.action_dim
+    assert structural_rank(env.system, env.system.nominal_params) == expected
+    rng = np.random.default_rng(5)
+    eye, zero = np.eye(n), np.zeros((n, n))
+    rows = []
+    for x, u in zip(rng.uniform(-1, 1, (8 * n, n)), rng.uniform(-1, 1, (8 * n, m))):
+        f = FIELDS[name](x, np.zeros(m), eye, eye)
+        rows.append(np.concatenate([f, FIELDS[name](x, u, zero, eye)]))
+    s = np.linalg.svd(np.asarray(rows), compute_uv=False)
+    assert int(np.sum(s > RCOND * s[0])) == expected
 
 
 def test_a_larger_cut_off_trades_noise_free_accuracy_for_noise_robustness():

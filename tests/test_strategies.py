@@ -359,6 +359,11 @@ def test_the_strategies_draw_from_keys_no_other_stream_uses():
     bootstrap = per_fault(jax.random.fold_in(root, strategies.STREAMS["bootstrap"]))
     bootstrap_draws = jax.vmap(lambda k: jax.random.split(k, 8))(bootstrap)
     ours = [forecast[None], bootstrap, bootstrap_draws.reshape(-1)]
+    from jaxtransfer.experiments.adaptation import dither_keys
+
+    dither = jax.vmap(lambda i: dither_keys(0, 5, i))(jnp.arange(128))
+    steps = jax.vmap(lambda k: jax.random.fold_in(k, 7))(dither.reshape(-1))
+    ours += [dither.reshape(-1), steps]
     assert not data(ours) & data(others)
 
 
@@ -456,3 +461,81 @@ def test_the_choices_figure_takes_a_sweep_of_two_tied_faults(tmp_path):
     }
     path = _plot_choices(tmp_path, {("spring_mass", "lqr"): arrays})
     assert path.stat().st_size > 0
+
+
+def test_excitation_about_the_executed_action_recovers_a_reversed_thruster():
+    """On the spacecraft with thruster 1 reversed, pi_s drives that thruster into
+    saturation, so its buffer's input and thrust columns move together: the
+    structured fit is rank-deficient and gets the reversal's sign wrong. Dither about
+    the executed action at a tenth of the limit lifts the fit to the structural rank
+    and recovers the sign; the buffer's actions are exactly ``clip(clip(u_s) + 0.1
+    z)``, and the cost is recorded as returns with and without it."""
+    from jaxtransfer.env import held_out_states
+    from jaxtransfer.experiments.adaptation import adapt, dither_keys, source_model
+    from jaxtransfer.identify import structural_rank
+
+    env = jaxtransfer.make("spacecraft", "clean")
+    A, B = jaxtransfer.linearize(env.system)
+    K, _, _ = jaxtransfer.control.lqr(A, B, env.Q, env.R)
+    x0s = held_out_states(env, 1, 0)
+    source = source_model(env, linear_feedback, K, x0s)
+    F_B = np.eye(10)
+    F_B[6, 6] = -1.0
+    fault = Fault(F_A=jnp.eye(10), F_B=jnp.asarray(F_B, jnp.float32))
+    keys = dither_keys(0, 1, 0)
+    closed = adapt(env, linear_feedback, K, source, fault, x0s)
+    excited = adapt(
+        env, linear_feedback, K, source, fault, x0s, dither=0.1, excitation_keys=keys
+    )
+    full = structural_rank(env.system, env.system.nominal_params)
+    (closed_fit, closed_info), (excited_fit, excited_info) = (
+        strategies.structured_estimate(env, a.buffer) for a in (closed, excited)
+    )
+    assert int(closed_info.rank) < full == int(excited_info.rank)
+    assert float(closed_fit.F_B[6, 6]) > 0 > float(excited_fit.F_B[6, 6])
+    np.testing.assert_allclose(excited_fit.F_B[6, 6], -1.0, atol=0.15)
+
+    buffer = excited.buffer
+    steps = jnp.arange(buffer.u.shape[1])
+    z = jax.vmap(lambda t: jax.random.normal(jax.random.fold_in(keys[0], t), (4,)))(
+        steps
+    )
+    u_s = jnp.clip(-buffer.x[0] @ K.T, -1.0, 1.0)
+    np.testing.assert_allclose(buffer.u[0], jnp.clip(u_s + 0.1 * z, -1, 1), atol=1e-5)
+    returns, undithered = excited.buffer_returns
+    np.testing.assert_array_equal(undithered, closed.buffer.reward.sum(-1))
+    np.testing.assert_array_equal(returns, buffer.reward.sum(-1))
+    assert closed.buffer_returns is None
+
+
+def test_the_full_rank_gate_keeps_pi_s_where_the_buffer_leaves_the_fit_undetermined(
+    tmp_path,
+):
+    """Two buffer transitions cannot determine the spring's three regressors: with
+    ``gate_full_rank`` the gate keeps ``pi_s`` on every fault, where the same
+    forecasts without the rule (the offline gate) deploy a candidate on some."""
+    from jaxtransfer.experiments import SweepConfig, run_sweep, safety
+
+    config = SweepConfig(
+        system="spring_mass",
+        controller="lqr",
+        family="rotation_scale_random",
+        faults=8,
+        chunk_size=8,
+        bootstrap=2,
+        forecast_episodes=4,
+        refine_steps=1,
+        buffer_steps=2,
+        gate_full_rank=True,
+    )
+    summary = run_sweep(config, tmp_path, progress_fn=None)
+    with np.load(tmp_path / "spring_mass" / "lqr" / "arrays.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    assert np.all(arrays["structured_rank"] <= 2)
+    np.testing.assert_array_equal(arrays["selected_choice"], -1)
+    np.testing.assert_array_equal(arrays["returns_selected"], arrays["returns_source"])
+    assert np.any(safety.regate(arrays, config.gate_margin) >= 0)
+    np.testing.assert_array_equal(
+        safety.regate(arrays, config.gate_margin, min_rank=3), -1
+    )
+    assert summary["strategies"]["choices"]["keep"] == 8

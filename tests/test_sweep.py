@@ -181,6 +181,9 @@ def test_unstable_and_uncontrollable_faults_give_finite_flagged_results(tmp_path
         (["--source-seeds", "5"], "--source-seeds applies only to --controller ppo"),
         (["--budget-scale", "0.5"], "unrecognized arguments: --budget-scale"),
         (["--controller", "lqr", "--mpc-planner", "authors"], "applies only to"),
+        (["--buffer-dither", "-0.1"], "buffer_dither must be a finite number >= 0"),
+        (["--controller", "ppo", "--buffer-dither", "0.1"], "applies only to"),
+        (["--gate-full-rank", "maybe"], "expected true or false, got 'maybe'"),
     ],
 )
 def test_sweep_rejects_bad_options(args, message, tmp_path, refused):
@@ -427,3 +430,24 @@ def test_two_processes_split_the_chunks(tmp_path):
     ours, ref = _arrays(shared), _arrays(reference)
     for key in ref:
         np.testing.assert_array_equal(ours[key], ref[key], err_msg=key)
+
+
+def test_every_committed_sweep_has_the_fingerprint_its_settings_give_today():
+    """The committed results are what today's code computes for their settings: a
+    change that alters results must bump a version (and the sweeps be rerun), and a
+    setting added since enters the fingerprint only where it is set."""
+    import dataclasses
+    from pathlib import Path
+
+    fields = {f.name for f in dataclasses.fields(SweepConfig)}
+    checked = 0
+    results = Path(__file__).resolve().parent.parent / "results" / "sweeps"
+    for path in sorted(results.glob("**/summary.json")):
+        summary = json.loads(path.read_text())
+        if "finished" not in summary:
+            continue
+        settings = {k: v for k, v in summary["config"].items() if k in fields}
+        fingerprint = SweepConfig(**settings).fingerprint()
+        assert fingerprint == summary["finished"]["fingerprint"], path
+        checked += 1
+    assert checked >= 40

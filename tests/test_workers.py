@@ -58,6 +58,13 @@ def test_two_workers_give_the_arrays_of_one(tmp_path):
     assert (tmp_path / "two" / "README.md").exists()
     assert "2 worker processes" in (tmp_path / "two" / "README.md").read_text()
     assert any((tmp_path / "cache").iterdir())  # the CLI filled its compile cache
+    pinned = _sweep(tmp_path / "pinned", "--workers", "2", "--pin-workers", env=env)
+    assert pinned.returncode == 0, pinned.stderr
+    ours = _arrays(tmp_path / "pinned" / "temperature" / "lqr" / "arrays.npz")
+    for key in ref:
+        np.testing.assert_array_equal(ours[key], ref[key], err_msg=key)
+    readme = (tmp_path / "pinned" / "README.md").read_text()
+    assert "2 worker processes pinned to one CPU each" in readme
 
 
 def test_workers_refuse_devices_and_the_cache_can_be_turned_off(tmp_path):
@@ -65,6 +72,10 @@ def test_workers_refuse_devices_and_the_cache_can_be_turned_off(tmp_path):
     proc = _sweep(tmp_path / "a", "--workers", "2", "--devices", "2", env=env)
     assert proc.returncode == 2
     assert "--workers does not combine with --devices" in proc.stderr
+    proc = _sweep(tmp_path / "c", "--pin-workers", env=env)
+    assert proc.returncode == 2
+    assert "--pin-workers applies only with --workers 2 or more" in proc.stderr
+    assert not (tmp_path / "c").exists()
     proc = _sweep(tmp_path / "b", "--no-compile-cache", env=env)
     assert proc.returncode == 0, proc.stderr
     assert not (tmp_path / "cache").exists()

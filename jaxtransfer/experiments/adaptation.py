@@ -24,7 +24,9 @@ from jaxtransfer.identify import FitDiagnostics, estimate_fault, fit_linear_core
 from jaxtransfer.rollout import (
     AnyPolicy,
     PolicyParams,
+    StatefulPolicy,
     Trajectory,
+    as_stateful,
     flatten_episodes,
     rollout,
 )
@@ -46,6 +48,40 @@ def start_states(env: Env, config) -> tuple[jax.Array, jax.Array]:
     if config.held_out_buffer:
         return x0s, held_out_states(env, count, config.seed)
     return x0s, x0s[:count]
+
+
+DITHER_STREAM = 300
+"""The buffer dither's key stream, ``fold_in(key(seed), DITHER_STREAM)`` (apart from
+the strategies' and the noise's): fault ``i``'s episode ``e`` draws from
+``fold_in(fold_in(stream, i), e)``, step ``t`` from ``fold_in`` of that with ``t``."""
+
+
+def dither_keys(seed: int, count: int, index: jax.Array) -> jax.Array:
+    """``(count,)`` dither keys of fault ``index``'s buffer episodes."""
+    key = jax.random.fold_in(jax.random.key(seed), DITHER_STREAM)
+    key = jax.random.fold_in(key, index)
+    return jax.vmap(lambda e: jax.random.fold_in(key, e))(jnp.arange(count))
+
+
+def dithered(policy: AnyPolicy, std: float, limit: float = jnp.inf) -> StatefulPolicy:
+    """``policy`` with seeded Gaussian excitation about its executed action, ``u_t =
+    clip(u(x_t), -limit, limit) + std * N(0, I)``, step ``t``'s drawn from
+    ``fold_in(key, t)``: params ``(policy_params, key)``. About the executed action,
+    so that a saturated input is excited too (``u(x_t) + std N`` would stay clipped).
+    The step counter is the carry's, so it stays unbatched under ``vmap``."""
+    inner = as_stateful(policy)
+
+    def init(params, state):
+        return inner.init(params[0], state), jnp.zeros((), jnp.int32)
+
+    def act(params, carry, state):
+        policy_params, key = params
+        memory, t = carry
+        u, memory = inner.act(policy_params, memory, state)
+        noise = jax.random.normal(jax.random.fold_in(key, t), u.shape, u.dtype)
+        return jnp.clip(u, -limit, limit) + std * noise, (memory, t + 1)
+
+    return StatefulPolicy(init=init, act=act, period=inner.period)
 
 
 class SourceModel(NamedTuple):
@@ -132,6 +168,9 @@ class Adaptation(NamedTuple):
         fault_hat_finite: bool, the estimate was finite.
         fit: the target fit's diagnostics.
         buffer: ``pi_s``'s episodes on ``P_t`` that the fit used, ``(E_b, T, ...)``.
+        buffer_returns: with a dither, ``(returns, undithered)``, each ``(E_b,)``:
+            the buffer episodes' returns with it and without (what the excitation
+            costs); ``None`` without.
     """
 
     known: Transform
@@ -144,12 +183,14 @@ class Adaptation(NamedTuple):
     fault_hat_finite: jax.Array
     fit: FitDiagnostics
     buffer: Trajectory
+    buffer_returns: tuple | None = None
 
     def diagnostics(self, source: SourceModel) -> dict[str, jax.Array]:
         """Per-fault scalars: the target fit's rank (and whether it is full), condition
         number and RMS residual, and the pseudo-inverse residuals ``||(I - B_t B_t^+)[A_s - A_t,
         B_s]||_F`` of the known and identified models (what no target action can
-        reproduce)."""
+        reproduce); with a dither, ``buffer_returns`` and ``buffer_returns_undithered``
+        (``(E_b,)``)."""
         n, m = self.B_t.shape
         residual = jnp.linalg.norm(
             mismatch_operator(
@@ -160,7 +201,14 @@ class Adaptation(NamedTuple):
             ),
             axis=(-2, -1),
         )
-        return {
+        dither = {}
+        if self.buffer_returns is not None:
+            returns, undithered = self.buffer_returns
+            dither = {
+                "buffer_returns": returns,
+                "buffer_returns_undithered": undithered,
+            }
+        return dither | {
             "identified_full_rank": self.fit.rank == n + m,
             "identified_rank": self.fit.rank,
             "identified_condition": self.fit.condition,
@@ -194,11 +242,15 @@ def adapt(
     clip: bool = True,
     steps: int = 0,
     keys: jax.Array | None = None,
+    dither: float = 0.0,
+    excitation_keys: jax.Array | None = None,
 ) -> Adaptation:
     """Identify ``P_t`` from ``pi_s``'s episodes at ``x0s_buffer: (E_b, n)`` (``keys:
     (E_b,)``, their noise keys under a noisy preset) and build both transforms;
     ``steps > 0`` keeps only the buffer's first ``steps`` transitions (episode by
-    episode).
+    episode). ``dither > 0`` excites the buffer episodes (:func:`dithered`, standard
+    deviation ``dither`` times the action limit, ``excitation_keys: (E_b,)`` from
+    :func:`dither_keys`) and also runs them without, for the cost.
 
     The estimated fault falls back to the identity where the fit leaves it non-finite
     (a rank-deficient buffer), so the transforms built from it stay finite.
@@ -207,6 +259,16 @@ def adapt(
     buffer = episodes(
         env, policy, policy_params, fault, x0s_buffer, clip=clip, keys=keys
     )
+    buffer_returns = None
+    if dither:
+        limit = env.action_limit if clip else jnp.inf
+        excited = dithered(policy, dither * env.action_limit, limit)
+        run = lambda x0, key, excitation: rollout(  # noqa: E731
+            env, excited, (policy_params, excitation), fault, x0, clip=clip, key=key
+        )
+        undithered = buffer
+        buffer = jax.vmap(run)(x0s_buffer, keys, excitation_keys)
+        buffer_returns = (buffer.reward.sum(-1), undithered.reward.sum(-1))
     if steps:
         taken = jnp.cumsum(buffer.valid.reshape(-1)).reshape(buffer.valid.shape)
         buffer = buffer._replace(valid=buffer.valid & (taken <= steps))
@@ -228,4 +290,5 @@ def adapt(
         fault_hat_finite=finite,
         fit=fit,
         buffer=buffer,
+        buffer_returns=buffer_returns,
     )

@@ -25,6 +25,7 @@ from jaxtransfer.experiments.strategies import (
     structured_estimate,
 )
 from jaxtransfer.faults import Fault
+from jaxtransfer.identify import structural_rank
 from jaxtransfer.rollout import AnyPolicy, noise_keys
 from jaxtransfer.transform import make_transformed_policy
 
@@ -35,6 +36,7 @@ OPTIONS = (
     "gate_margin",
     "forecast_width",
     "refine_steps",
+    "gate_full_rank",
 )
 """The :class:`~jaxtransfer.experiments.SweepConfig` fields of the strategies."""
 
@@ -68,14 +70,20 @@ def classical_realised(returns: jax.Array, diverged: jax.Array) -> dict:
     }
 
 
-def gate_settings(config) -> GateSettings:
+def gate_settings(env: Env, config) -> GateSettings:
     """The :class:`~jaxtransfer.experiments.strategies.GateSettings` of a sweep's
-    config."""
+    config on ``env``."""
+    system = env.system
     return GateSettings(
         forecast_episodes=config.forecast_episodes,
         bootstrap=config.bootstrap,
         margin=config.gate_margin,
         width=config.forecast_width,
+        min_rank=(
+            structural_rank(system, system.nominal_params)
+            if config.gate_full_rank
+            else 0
+        ),
     )
 
 
@@ -173,7 +181,7 @@ def evaluate(
         candidates,
         adaptation.buffer,
         key,
-        gate_settings(config),
+        gate_settings(env, config),
         noise,
         clip=clip,
     )

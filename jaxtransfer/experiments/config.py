@@ -6,6 +6,7 @@ import functools
 import hashlib
 import inspect
 import json
+import math
 
 from jaxtransfer import tasks
 from jaxtransfer.experiments.base import controller as get_controller
@@ -18,6 +19,9 @@ another buffer, a fixed bug), and not for a change that leaves results bit-ident
 A change to the safe-adaptation strategies alone bumps
 :data:`~jaxtransfer.experiments.strategies.STRATEGIES_VERSION` instead."""
 
+LATER_FIELDS = ("gate_full_rank", "buffer_dither")
+"""Fields added after sweeps were committed: they enter the fingerprint only where set
+to other than their default, whose results are those of the code before them."""
 COMMON_FIELDS = (
     "system",
     "controller",
@@ -93,6 +97,17 @@ class SweepConfig:
     forecast_width: float = 2.2
     """A forecast's interval is its mean -+ ``forecast_width`` sigma (tuned on seed 1 to
     cover 90 % of realised returns)."""
+    gate_full_rank: bool = False
+    """The gate also keeps ``pi_s`` wherever the structured fit's rank is below the
+    system's structural rank (``jaxtransfer.identify.structural_rank``): there the
+    buffer leaves some of the fault's directions undetermined, and the forecasts rest
+    on their nominal values."""
+    buffer_dither: float = 0.0
+    """``lqr``, ``mpc``: the standard deviation of seeded Gaussian excitation about
+    ``pi_s``'s executed (clipped) action in the buffer episodes, as a fraction of the
+    action limit (0: none). It makes a closed-loop buffer informative in directions a
+    feedback (or a saturated input) leaves unseen, at a cost the sweep records: the
+    buffer episodes' returns with and without it."""
     refine_steps: int = 5
     """``lqr``, ``ppo``: gradient steps of the ``refined`` strategy."""
     mpc_planner: str = "exact"
@@ -161,6 +176,14 @@ class SweepConfig:
         for name in ("gate_margin", "forecast_width"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 <= self.buffer_dither < math.inf:
+            raise ValueError(
+                f"buffer_dither must be a finite number >= 0, got {self.buffer_dither}"
+            )
+        if not isinstance(self.gate_full_rank, bool):
+            raise ValueError(
+                f"gate_full_rank must be True or False, got {self.gate_full_rank!r}"
+            )
         if self.mpc_planner not in ("exact", "authors"):
             raise ValueError(
                 f"mpc_planner must be 'exact' or 'authors', got {self.mpc_planner!r}"
@@ -183,15 +206,22 @@ class SweepConfig:
     def fingerprint(self) -> str:
         """A hash of everything that determines the per-fault results: the common
         fields, the controller's own options (the strategies' settings only where it
-        runs strategies), :data:`RESULTS_VERSION` and, for a sweep that runs
-        strategies, :data:`~jaxtransfer.experiments.strategies.STRATEGIES_VERSION`."""
+        runs strategies; :data:`LATER_FIELDS` only where set), :data:`RESULTS_VERSION`
+        and, for a sweep that runs strategies,
+        :data:`~jaxtransfer.experiments.strategies.STRATEGIES_VERSION`."""
         from jaxtransfer.experiments import candidates, strategies
 
         options = get_controller(self.controller).options
         runs_strategies = "strategy" in options and bool(candidates.chosen(self))
         if not runs_strategies:  # the strategies' settings change nothing
             options = [o for o in options if o not in candidates.OPTIONS]
+        defaults = {f.name: f.default for f in dataclasses.fields(SweepConfig)}
         fields = {name: getattr(self, name) for name in (*COMMON_FIELDS, *options)}
+        fields = {
+            name: value
+            for name, value in fields.items()
+            if name not in LATER_FIELDS or value != defaults[name]
+        }
         fields["results_version"] = RESULTS_VERSION
         if runs_strategies:
             fields["strategies_version"] = strategies.STRATEGIES_VERSION

@@ -19,7 +19,12 @@ from jaxtransfer.control import linear_feedback, lqr
 from jaxtransfer.control.lqr import lqr_stabilising
 from jaxtransfer.env import Env
 from jaxtransfer.experiments import candidates, safety, strategies
-from jaxtransfer.experiments.adaptation import adapt, source_model, start_states
+from jaxtransfer.experiments.adaptation import (
+    adapt,
+    dither_keys,
+    source_model,
+    start_states,
+)
 from jaxtransfer.experiments.base import CLASSICAL_POLICIES as POLICIES
 from jaxtransfer.experiments.base import Experiment
 from jaxtransfer.faults import Fault
@@ -27,8 +32,9 @@ from jaxtransfer.rollout import episode_return, noise_keys
 from jaxtransfer.systems.base import linearize
 from jaxtransfer.transform import Transform, make_transformed_policy
 
-STRATEGY_OPTIONS = ("buffer_steps", *candidates.OPTIONS)
-"""The SweepConfig fields of the safe-adaptation strategies and the buffer study."""
+STRATEGY_OPTIONS = ("buffer_steps", "buffer_dither", *candidates.OPTIONS)
+"""The SweepConfig fields of the safe-adaptation strategies and of the buffer (its
+length and its excitation)."""
 transformed_feedback = make_transformed_policy(linear_feedback)
 """``u = S x + M (-K x)`` with params ``(K, Transform)``."""
 
@@ -80,6 +86,8 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
         buffer,
         steps=config.buffer_steps,
         keys=noise_keys(env, config.seed, "buffer", config.buffer_episodes, index),
+        dither=config.buffer_dither,
+        excitation_keys=dither_keys(config.seed, config.buffer_episodes, index),
     )
     A_design = jnp.stack([adaptation.A_t, adaptation.A_t_hat])
     B_design = jnp.stack([adaptation.B_t, adaptation.B_t_hat])

@@ -22,7 +22,12 @@ import jax.numpy as jnp
 from jaxtransfer.control.mpc import cost_matrix, make_mpc_policy, mpc_config, mpc_model
 from jaxtransfer.env import Env
 from jaxtransfer.experiments import candidates, safety, strategies
-from jaxtransfer.experiments.adaptation import adapt, source_model, start_states
+from jaxtransfer.experiments.adaptation import (
+    adapt,
+    dither_keys,
+    source_model,
+    start_states,
+)
 from jaxtransfer.experiments.base import CLASSICAL_POLICIES as POLICIES
 from jaxtransfer.experiments.base import Experiment
 from jaxtransfer.faults import Fault, no_fault
@@ -83,6 +88,8 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
         context["x0s_buffer"][: config.buffer_episodes],
         clip=settings.clip,
         keys=noise_keys(env, config.seed, "buffer", config.buffer_episodes, index),
+        dither=config.buffer_dither,
+        excitation_keys=dither_keys(config.seed, config.buffer_episodes, index),
     )
     known = adaptation.known
     none = Transform(
@@ -137,7 +144,11 @@ EXPERIMENT = Experiment(
     policies=POLICIES,
     context=context,
     per_fault=per_fault,
-    options=("mpc_planner", *(o for o in candidates.OPTIONS if o != "refine_steps")),
+    options=(
+        "mpc_planner",
+        "buffer_dither",
+        *(o for o in candidates.OPTIONS if o != "refine_steps"),
+    ),
     strategies=("plain", "executed", "nonlinear", "ce", "selected"),
     settings=settings,
     summary=safety.summary,

@@ -30,9 +30,18 @@ def candidates_in(arrays: dict) -> list[str]:
     return [c for c in CANDIDATES if f"forecast_{c}" in arrays]
 
 
-def regate(arrays: dict, margin: float) -> np.ndarray:
+def keep_where_undetermined(arrays: dict, choice: np.ndarray, min_rank: int):
+    """``choice`` with ``pi_s`` kept (``-1``) where the structured fit's rank is below
+    ``min_rank``, as a gate with ``GateSettings.min_rank`` does (0: ``choice``)."""
+    if not min_rank:
+        return choice
+    return np.where(arrays["structured_rank"] < min_rank, -1, choice)
+
+
+def regate(arrays: dict, margin: float, min_rank: int = 0) -> np.ndarray:
     """The gate's choice per fault for ``margin`` (``-1``: keep ``pi_s``), as the
-    sweep's gate computes it (:func:`~jaxtransfer.experiments.strategies.select`)."""
+    sweep's gate computes it (:func:`~jaxtransfer.experiments.strategies.select`),
+    keeping ``pi_s`` below ``min_rank``."""
     names = candidates_in(arrays)
     paired = lambda kind: np.stack(  # noqa: E731  (N, C, K or B), paired with pi_s
         [
@@ -47,7 +56,8 @@ def regate(arrays: dict, margin: float) -> np.ndarray:
     lower = np.where(np.isfinite(lower), lower, -np.inf)
     best = lower.argmax(1)
     tau = metrics.tolerance(arrays["forecast_source"])
-    return np.where(lower[np.arange(len(best)), best] > tau, best, -1)
+    choice = np.where(lower[np.arange(len(best)), best] > tau, best, -1)
+    return keep_where_undetermined(arrays, choice, min_rank)
 
 
 def realised(arrays: dict, choice: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,7 +92,7 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float | None:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
-def report(arrays: dict, margin: float | None = None) -> dict:
+def report(arrays: dict, margin: float | None = None, min_rank: int = 0) -> dict:
     """The strategies' summary: the gate's harmful / positive / tie rates against
     ``pi_s`` (intervals as every rate), the mean captured gain ``clip((J_sel - J_s) /
     (J_best - J_s), 0, 1)`` and the keep rate on faults where the hindsight-best
@@ -91,11 +101,16 @@ def report(arrays: dict, margin: float | None = None) -> dict:
     band, neither diverged) and its interval's coverage of the realised return.
 
     ``margin`` re-gates offline (:func:`regate`); the sweep's own choice otherwise.
+    ``min_rank`` keeps ``pi_s`` where the structured fit's rank is below it
+    (:func:`keep_where_undetermined`).
     """
     names = candidates_in(arrays)
     if not names or "selected_choice" not in arrays:
         return {}
-    choice = arrays["selected_choice"] if margin is None else regate(arrays, margin)
+    if margin is None:
+        choice = keep_where_undetermined(arrays, arrays["selected_choice"], min_rank)
+    else:
+        choice = regate(arrays, margin, min_rank)
     J_s, D_s = arrays["returns_source"].mean(-1), arrays["diverged_source"]
     J_sel, D_sel = realised(arrays, choice)
     J = {c: arrays[f"returns_{_name(c)}"].mean(-1) for c in names}

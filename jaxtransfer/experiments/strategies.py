@@ -21,7 +21,8 @@ never the true fault. The candidates:
   nominal system under the structured estimate) from fresh initial states, with an
   interval from a bootstrap over the buffer's transitions; the candidate with the best
   lower bound is deployed if it beats the forecast of ``pi_s`` by the margin, else
-  ``pi_s`` is kept.
+  ``pi_s`` is kept (and, with ``GateSettings.min_rank``, wherever the buffer leaves
+  the structured estimate undetermined).
 
 Everything is a pure function of pytrees, ``jit``-ed and ``vmap``-ed over faults by the
 experiment that uses it.
@@ -320,6 +321,9 @@ class GateSettings(NamedTuple):
         bootstrap: refits of the structured model on resampled buffer transitions.
         margin: the gate's lower bound is ``gain - margin * spread``.
         width: the forecast interval is ``mean -+ width * sigma``.
+        min_rank: the gate keeps ``pi_s`` where the structured fit's rank is below
+            this (the system's :func:`~jaxtransfer.identify.structural_rank`: the
+            buffer leaves some fault directions undetermined); 0: never.
 
     :class:`~jaxtransfer.experiments.SweepConfig` holds the defaults, tuned on seed 1.
     """
@@ -328,6 +332,7 @@ class GateSettings(NamedTuple):
     bootstrap: int
     margin: float
     width: float
+    min_rank: int = 0
 
 
 def forecast_states(env: Env, count: int, seed: int) -> jax.Array:
@@ -420,6 +425,8 @@ def run_strategies(
     stacked = jax.tree.map(lambda *f: jnp.stack(f), *(forecasts[n] for n in names))
     tolerance = lambda J: metrics.REL_TOL * jnp.abs(J) + metrics.ABS_TOL  # noqa: E731
     choice = select(stacked, forecasts["source"], gate.margin, tolerance)
+    if gate.min_rank:
+        choice = jnp.where(fit.rank < gate.min_rank, -1, choice)
     returns = jnp.stack([realised["source"][0], *(realised[n][0] for n in names)])
     hits = jnp.stack([realised["source"][1], *(realised[n][1] for n in names)])
     out |= {

@@ -62,6 +62,22 @@ def versus(J: dict, D: dict, policy: str, reference: str, J_oracle=None, valid=N
     return entry
 
 
+def dither_cost(arrays: dict) -> dict:
+    """What the buffer's excitation costs on ``P_t``: per fault, the mean over buffer
+    episodes of ``J_undithered - J_dithered``, absolute and relative to
+    ``|J_undithered|``: medians with intervals over the faults where it is finite, and
+    the count of those left out."""
+    J, J_plain = arrays["buffer_returns"], arrays["buffer_returns_undithered"]
+    lost = (J_plain - J).mean(-1)
+    relative = lost / np.maximum(np.abs(J_plain.mean(-1)), metrics.ABS_TOL)
+    finite = np.isfinite(relative)
+    return {
+        "relative_return_lost": metrics.median(relative[finite]),
+        "return_lost": metrics.median(lost[finite]),
+        "excluded_not_finite": int((~finite).sum()),
+    }
+
+
 def summarise(arrays: dict, controller_summary=None) -> dict:
     """The sweep's aggregates: per deployed policy against ``pi_s`` (positive, tie and
     harmful rates with intervals, median jumpstart and normalised jumpstart), paired
@@ -86,6 +102,8 @@ def summarise(arrays: dict, controller_summary=None) -> dict:
     summary["paired"] = {
         f"{a}_vs_{b}": versus(J, D, a, b) for a, b in COMPARISONS if a in J and b in J
     }
+    if "buffer_returns" in arrays:
+        summary["buffer_dither_cost"] = dither_cost(arrays)
     if controller_summary is not None:
         summary |= controller_summary(arrays)
     flags = {f"diverged_{k}": int(v.sum()) for k, v in D.items()}
