@@ -188,6 +188,7 @@ def test_a_sweep_with_every_strategy_records_forecasts_and_the_choice(tmp_path):
         np.testing.assert_array_equal(
             arrays["returns_selected"][i], arrays[f"returns_{names[c + 1]}"][i]
         )
+    assert np.all(arrays["structured_rank"] == 3)  # the spring's structural rank
     assert arrays["forecast_plain_draws"].shape == (6, 3)
     assert arrays["forecast_plain_returns"].shape == (6, 2)
     low, high = arrays["forecast_ce_low"], arrays["forecast_ce_high"]
@@ -539,3 +540,25 @@ def test_the_full_rank_gate_keeps_pi_s_where_the_buffer_leaves_the_fit_undetermi
         safety.regate(arrays, config.gate_margin, min_rank=3), -1
     )
     assert summary["strategies"]["choices"]["keep"] == 8
+
+
+def test_the_fit_cut_off_reaches_the_strategies_structured_fit(tmp_path):
+    """``fit_rcond`` is the structured fit's cut-off: at half the largest singular
+    value it keeps fewer directions than the spring's three, which the default keeps
+    (the sweep test above)."""
+    from jaxtransfer.experiments import SweepConfig, run_sweep
+
+    config = SweepConfig(
+        system="spring_mass",
+        controller="lqr",
+        family="rotation_scale_random",
+        faults=4,
+        chunk_size=4,
+        bootstrap=2,
+        forecast_episodes=2,
+        strategy="plain,nonlinear,selected",
+        fit_rcond=0.5,
+    )
+    run_sweep(config, tmp_path, progress_fn=None)
+    with np.load(tmp_path / "spring_mass" / "lqr" / "arrays.npz") as data:
+        assert np.all(data["structured_rank"] < 3)

@@ -37,6 +37,7 @@ OPTIONS = (
     "forecast_width",
     "refine_steps",
     "gate_full_rank",
+    "fit_rcond",
 )
 """The :class:`~jaxtransfer.experiments.SweepConfig` fields of the strategies."""
 
@@ -84,6 +85,7 @@ def gate_settings(env: Env, config) -> GateSettings:
             if config.gate_full_rank
             else 0
         ),
+        rcond=config.fit_rcond,
     )
 
 
@@ -132,7 +134,8 @@ def evaluate(
     limit = env.action_limit
     transformed = make_transformed_policy(policy)
     identified = adaptation.identified
-    estimate, _ = structured_estimate(env, adaptation.buffer)
+    gate = gate_settings(env, config)
+    estimate, _ = structured_estimate(env, adaptation.buffer, rcond=gate.rcond)
     if adaptation.B_t_hat.shape[1] == 1:
         executed = Candidate(make_executed_policy(policy, limit), (params, identified))
     else:
@@ -181,7 +184,7 @@ def evaluate(
         candidates,
         adaptation.buffer,
         key,
-        gate_settings(env, config),
+        gate,
         noise,
         clip=clip,
     )

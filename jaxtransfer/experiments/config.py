@@ -10,6 +10,7 @@ import math
 
 from jaxtransfer import tasks
 from jaxtransfer.experiments.base import controller as get_controller
+from jaxtransfer.identify import RCOND
 
 RESULTS_VERSION = 2
 """The format and meaning of a sweep's per-fault results. It is part of every
@@ -19,7 +20,7 @@ another buffer, a fixed bug), and not for a change that leaves results bit-ident
 A change to the safe-adaptation strategies alone bumps
 :data:`~jaxtransfer.experiments.strategies.STRATEGIES_VERSION` instead."""
 
-LATER_FIELDS = ("gate_full_rank", "buffer_dither")
+LATER_FIELDS = ("gate_full_rank", "buffer_dither", "fit_rcond")
 """Fields added after sweeps were committed: they enter the fingerprint only where set
 to other than their default, whose results are those of the code before them."""
 COMMON_FIELDS = (
@@ -102,6 +103,12 @@ class SweepConfig:
     system's structural rank (``jaxtransfer.identify.structural_rank``): there the
     buffer leaves some of the fault's directions undetermined, and the forecasts rest
     on their nominal values."""
+    fit_rcond: float = RCOND
+    """The strategies' structured fit cuts singular values of its regressors below
+    ``fit_rcond`` times the largest (default ``jaxtransfer.identify.RCOND``, 1e-6).
+    Under sensor noise a larger cut (1e-3) keeps the directions that mostly the noise
+    excites nominal (``benchmarks/structured_fit_noise.py``); without noise it costs
+    accuracy."""
     buffer_dither: float = 0.0
     """``lqr``, ``mpc``: the standard deviation of seeded Gaussian excitation about
     ``pi_s``'s executed (clipped) action in the buffer episodes, as a fraction of the
@@ -176,6 +183,8 @@ class SweepConfig:
         for name in ("gate_margin", "forecast_width"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.fit_rcond < 1:
+            raise ValueError(f"fit_rcond must be in (0, 1), got {self.fit_rcond}")
         if not 0 <= self.buffer_dither < math.inf:
             raise ValueError(
                 f"buffer_dither must be a finite number >= 0, got {self.buffer_dither}"

@@ -324,6 +324,8 @@ class GateSettings(NamedTuple):
         min_rank: the gate keeps ``pi_s`` where the structured fit's rank is below
             this (the system's :func:`~jaxtransfer.identify.structural_rank`: the
             buffer leaves some fault directions undetermined); 0: never.
+        rcond: the structured fit's relative singular-value cut-off (its main fit
+            and refits, and the estimate ``nonlinear`` and ``refined`` use).
 
     :class:`~jaxtransfer.experiments.SweepConfig` holds the defaults, tuned on seed 1.
     """
@@ -333,6 +335,7 @@ class GateSettings(NamedTuple):
     margin: float
     width: float
     min_rank: int = 0
+    rcond: float = RCOND
 
 
 def forecast_states(env: Env, count: int, seed: int) -> jax.Array:
@@ -388,9 +391,11 @@ def run_strategies(
         returns, hit = jax.vmap(run)(x0s, eval_keys)
         return returns, hit.any()
 
-    estimate, fit = structured_estimate(env, buffer)
+    estimate, fit = structured_estimate(env, buffer, rcond=gate.rcond)
     weights = bootstrap_weights(key, buffer.valid, gate.bootstrap)
-    refits, _ = jax.vmap(lambda w: structured_estimate(env, buffer, w))(weights)
+    refits, _ = jax.vmap(
+        lambda w: structured_estimate(env, buffer, w, rcond=gate.rcond)
+    )(weights)
     models = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), estimate, refits)
 
     out = {
