@@ -71,6 +71,14 @@ sweep --system $ALL "${EVAL[@]}" --family diagonal --preset noisy $NOISY --worke
 sweep --system $TWO "${EVAL[@]}" --family rotation_scale_random --preset noisy $NOISY \
     --workers 2 --out $S/safe_adaptation_noisy/rotation_scale_random
 
+# The noisy cart-pole with the structured fit's cut-off at 1e-3 (docs/safety.md): the
+# seed-1 check (re-gated offline at the noisy margin), then the seed-0 evaluation.
+sweep --system cartpole "${LQR[@]}" --family diagonal --buffer-episodes 1 --preset noisy \
+    --fit-rcond 1e-3 --workers 2 --out $S/fit_rcond_noisy/tuning_diagonal_buffer1
+# shellcheck disable=SC2086
+sweep --system cartpole "${EVAL[@]}" --family diagonal --preset noisy $NOISY \
+    --fit-rcond 1e-3 --workers 2 --out $S/fit_rcond_noisy/diagonal
+
 # 4. How much data: the buffer study.
 $DRY "$BIN/python" -m jaxtransfer.experiments.buffer_study --out $S/buffer_study
 
