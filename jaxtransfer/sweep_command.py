@@ -37,9 +37,9 @@ def sweep_configs(args: argparse.Namespace) -> list:
     options it reads. An option that no chosen controller reads, set away from its
     default, is refused."""
     from jaxtransfer.experiments import CONTROLLERS, SweepConfig
-    from jaxtransfer.experiments.config import controller_fields
+    from jaxtransfer.experiments.config import controller_fields, field_defaults
 
-    defaults = {f.name: f.default for f in dataclasses.fields(SweepConfig)}
+    defaults = field_defaults()
     specific = set(controller_fields())
     used = {o for c in args.controller for o in CONTROLLERS[c].options}
     for name in sorted(specific - used):

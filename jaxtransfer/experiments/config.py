@@ -203,7 +203,7 @@ class SweepConfig:
                 f"buffer_episodes and source_episodes must be <= {env.eval_episodes} "
                 "(the evaluation episodes they reuse without held_out_buffer)"
             )
-        defaults = {f.name: f.default for f in dataclasses.fields(SweepConfig)}
+        defaults = field_defaults()
         for name in sorted(set(controller_fields()) - set(experiment.options)):
             if getattr(self, name) != defaults[name]:
                 users = [c for c, e in _controllers().items() if name in e.options]
@@ -224,7 +224,7 @@ class SweepConfig:
         runs_strategies = "strategy" in options and bool(candidates.chosen(self))
         if not runs_strategies:  # the strategies' settings change nothing
             options = [o for o in options if o not in candidates.OPTIONS]
-        defaults = {f.name: f.default for f in dataclasses.fields(SweepConfig)}
+        defaults = field_defaults()
         fields = {name: getattr(self, name) for name in (*COMMON_FIELDS, *options)}
         fields = {
             name: value
@@ -236,6 +236,11 @@ class SweepConfig:
             fields["strategies_version"] = strategies.STRATEGIES_VERSION
         digest = hashlib.sha256(json.dumps(fields, sort_keys=True).encode())
         return digest.hexdigest()[:16]
+
+
+def field_defaults() -> dict:
+    """``{field: default}`` of :class:`SweepConfig`."""
+    return {f.name: f.default for f in dataclasses.fields(SweepConfig)}
 
 
 def _controllers():
