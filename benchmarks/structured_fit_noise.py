@@ -6,11 +6,13 @@ Under a noisy preset the buffer's states are measured with noise, so the regress
 are noisy, and pi_s's closed-loop buffer decays toward the origin, where the noise is
 comparable with them. This collects pi_s's (LQR) buffers on the sweep's faults, with
 the sweep's keys and states, and fits each one at several relative cut-offs ``rcond``
-(the default, :data:`~jaxtransfer.identify.RCOND`, is float32's precision). It reports,
+(the default, :data:`~jaxtransfer.identify.RCOND`, is float32's precision), and with
+the cut-off that generalised cross-validation chooses per fit
+(:func:`~jaxtransfer.identify.gcv_keep`). It reports,
 per system, preset and buffer, the median relative errors over faults that
 ``buffer_study`` reports, ``||F_A_hat - F_A|| / ||F_A||`` and ``||(F_B_hat - F_B) B_s||
 / ||F_B B_s||`` (not defined where an actuator is lost, ``B_t = 0``: those faults are
-counted), with 95 % bootstrap intervals:
+counted), with 95 % bootstrap intervals, and the median rank kept:
 
     python benchmarks/structured_fit_noise.py --faults 256 \\
         --out results/benchmarks/structured_fit_noise.json
@@ -31,12 +33,16 @@ from jaxtransfer.experiments import SweepConfig, lqr
 from jaxtransfer.experiments.adaptation import episodes
 from jaxtransfer.experiments.runner import sweep_faults
 from jaxtransfer.experiments.strategies import structured_estimate
-from jaxtransfer.identify import RCOND
+from jaxtransfer.identify import GCV, RCOND
 from jaxtransfer.rollout import noise_keys
 from jaxtransfer.systems.base import linearize
 
-CUT_OFFS = (RCOND, 1e-4, 1e-3, 1e-2)
-"""The relative singular-value cut-offs compared."""
+CUT_OFFS = (RCOND, 1e-4, 1e-3, 1e-2, GCV)
+"""The relative singular-value cut-offs compared, and the data-chosen one."""
+
+
+def _label(rcond) -> str:
+    return rcond if isinstance(rcond, str) else f"{rcond:g}"
 
 
 def fit_errors(system: str, preset: str, family: str, faults: int, buffer: int):
@@ -59,7 +65,7 @@ def fit_errors(system: str, preset: str, family: str, faults: int, buffer: int):
     def per_fault(fault, index):
         keys = noise_keys(env, config.seed, "buffer", buffer, index)
         runs = episodes(env, linear_feedback, context["K_s"], fault, starts, keys=keys)
-        return [structured_estimate(env, runs, rcond=rcond)[0] for rcond in CUT_OFFS]
+        return [structured_estimate(env, runs, rcond=rcond) for rcond in CUT_OFFS]
 
     _, B_s = linearize(env.system)
     B_s = np.asarray(B_s, np.float64)
@@ -67,12 +73,13 @@ def fit_errors(system: str, preset: str, family: str, faults: int, buffer: int):
     B_t_norm = np.linalg.norm(B_t, axis=(-2, -1))
     estimates = jax.jit(jax.vmap(per_fault))(batch, np.arange(faults))
     out = {}
-    for rcond, estimate in zip(CUT_OFFS, estimates, strict=True):
+    for rcond, (estimate, fit) in zip(CUT_OFFS, estimates, strict=True):
         A_err = np.linalg.norm(np.asarray(estimate.F_A) - F_A, axis=(-2, -1))
         B_err = np.linalg.norm(np.asarray(estimate.F_B) @ B_s - B_t, axis=(-2, -1))
-        out[f"{rcond:g}"] = {
+        out[_label(rcond)] = {
             "F_A": metrics.median(A_err / np.linalg.norm(F_A, axis=(-2, -1))),
             "B_t": metrics.median(B_err[B_t_norm > 0] / B_t_norm[B_t_norm > 0]),
+            "rank": float(np.median(np.asarray(fit.rank))),
         }
     out["excluded_from_B_t"] = {"B_t = 0 (actuator lost)": int((B_t_norm == 0).sum())}
     return out
@@ -108,8 +115,9 @@ def main(argv: list[str] | None = None) -> dict:
                 print(
                     cell,
                     *(
-                        f"{rcond:g}: F_A {errors[f'{rcond:g}']['F_A']['median']:.3g}"
-                        f" B_t {errors[f'{rcond:g}']['B_t']['median']:.3g}"
+                        f"{_label(rcond)}: F_A {errors[_label(rcond)]['F_A']['median']:.3g}"
+                        f" B_t {errors[_label(rcond)]['B_t']['median']:.3g}"
+                        f" rank {errors[_label(rcond)]['rank']:g}"
                         for rcond in CUT_OFFS
                     ),
                     sep="  ",

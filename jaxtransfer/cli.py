@@ -91,6 +91,14 @@ def _fraction(value: str) -> float:
     return number
 
 
+def _number_or_word(value: str) -> float | str:
+    """A number, or a word that names a rule in its place (``--fit-rcond gcv``)."""
+    try:
+        return float(value)
+    except ValueError:
+        return value
+
+
 def _flag(value: str) -> bool:
     if value.lower() in ("1", "true", "yes"):
         return True
@@ -132,7 +140,9 @@ def _add_sweep_options(parser: argparse.ArgumentParser) -> None:
             continue
         hint = hints[field.name]
         # Counts must be >= 1 here; other numbers are checked by SweepConfig itself.
-        kind = {int: _positive, bool: _flag}.get(hint, hint)
+        kind = {int: _positive, bool: _flag, float | str: _number_or_word}.get(
+            hint, hint
+        )
         if hint is int and field.default < 1:  # the seed, buffer_steps
             kind = int
         if field.name == "preset":

@@ -31,6 +31,9 @@ from jaxtransfer.systems.base import split
 
 RCOND = 1e-6
 """Relative singular-value cut-off: about ten float32 epsilons, the data's precision."""
+GCV = "gcv"
+"""The structured fit's data-chosen cut-off (:func:`gcv_keep`), in place of a fixed
+relative ``rcond``."""
 
 
 class FitDiagnostics(NamedTuple):
@@ -193,7 +196,7 @@ def fit_fault_core(
     integrator,
     state_bound,
     weights=None,
-    rcond: float = RCOND,
+    rcond: float | str = RCOND,
 ):
     """The structured fault fit (no checks; jit/vmap-safe): ``(Fault, FitDiagnostics)``.
 
@@ -209,6 +212,7 @@ def fit_fault_core(
     largest are cut: under sensor noise a closed-loop buffer near the origin leaves
     directions that mostly the noise excites, and a larger cut than the default's
     float32 precision keeps them nominal (``benchmarks/structured_fit_noise.py``).
+    ``rcond=GCV`` chooses the cut from the data instead (:func:`gcv_keep`).
     """
     n = x.shape[-1]
     dtype = x.dtype
@@ -238,7 +242,10 @@ def fit_fault_core(
         nominal = (f_reg + gu_reg).astype(jnp.float64)
         Y = (y.astype(jnp.float64) - nominal) * w  # the deviation's target
         U, s, Vt = jnp.linalg.svd(Phi, full_matrices=False)
-        keep = s > rcond * s[0]
+        if rcond == GCV:
+            keep = gcv_keep(s, U.T @ Y, jnp.sum(Y**2), jnp.sum(w**2))
+        else:
+            keep = s > rcond * s[0]
         s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
         delta = Vt.T @ (s_inv[:, None] * (U.T @ Y))  # (2n, n): Y ~ Phi delta
         eye = jnp.eye(n, dtype=jnp.float64)
@@ -253,6 +260,46 @@ def fit_fault_core(
             residual=residual.astype(dtype),
         )
     return fault, diagnostics
+
+
+def gcv_keep(
+    s: jax.Array, projections: jax.Array, total: jax.Array, count: jax.Array
+) -> jax.Array:
+    r"""Which singular directions a truncated least-squares fit keeps, chosen by
+    generalised cross-validation (Golub, Heath and Wahba 1979; Hansen 1987 for the
+    truncated SVD).
+
+    Keeping the ``k`` largest of the regressors' singular values ``s`` leaves the
+    residual sum of squares :math:`r_k = \|Y\|^2 - \sum_{i<k} \|u_i^T Y\|^2`, and
+    the fit has ``k`` degrees of freedom per target column, so the kept count
+    minimises :math:`r_k / (N - k)^2` over ``k = 0 .. rank`` (the rank at
+    :data:`RCOND`; ``k = 0`` is the nominal model). A direction is kept where it
+    explains more of the targets than noise fitting ``k`` more parameters would:
+    noise-free data keep every determined direction, noisy data drop those that
+    mostly the noise excites. In float64, inside the fit.
+
+    Args:
+        s: ``(p,)`` singular values, descending.
+        projections: ``(p, c)`` the targets on the left singular vectors, ``U^T Y``.
+        total: ``||Y||^2``. count: ``N``, the (weighted) number of rows.
+
+    Returns:
+        ``(p,)`` bool, the first ``k`` True.
+    """
+    p = s.shape[0]
+    determined = s > RCOND * s[0]
+    explained = jnp.cumsum(jnp.where(determined, jnp.sum(projections**2, -1), 0.0))
+    kept = jnp.arange(p + 1)
+    residual = jnp.concatenate([jnp.zeros(1, explained.dtype), explained])
+    residual = jnp.maximum(total - residual, 0.0)
+    dof = count - kept.astype(residual.dtype)
+    score = jnp.where(
+        (dof > 0) & (kept <= determined.sum()), residual / dof**2, jnp.inf
+    )
+    # The first minimiser, without argmin (whose reduction jax types at float32
+    # here, inside enable_x64 under a trace).
+    best = jnp.sum(jnp.cumsum(score == jnp.min(score)) == 0)
+    return jnp.arange(p) < best
 
 
 def structural_rank(system, params, rcond: float = RCOND) -> int:

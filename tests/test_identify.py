@@ -14,6 +14,7 @@ from jaxtransfer.identify import (
     estimate_fault,
     fit_linear,
     fit_linear_batched,
+    gcv_keep,
     structural_rank,
 )
 from jaxtransfer.rollout import noise_keys, rollout
@@ -210,23 +211,57 @@ def test_the_structural_rank_counts_the_regressors_data_can_tell_apart(name, exp
     assert int(np.sum(s > RCOND * s[0])) == expected
 
 
+@settings(max_examples=40, deadline=None)
+@given(
+    st.integers(8, 40),
+    st.integers(1, 6),
+    st.floats(1e-4, 1.0),
+    st.integers(0, 2**31 - 1),
+)
+def test_gcv_keeps_the_count_that_minimises_cross_validation(rows, p, noise, seed):
+    """Against the truncated fits themselves, in NumPy: for each kept count ``k``
+    the least-squares fit on the ``k`` largest singular directions, its residual
+    ``r_k`` and the score ``r_k / (N - k)^2``; the first minimiser over ``k = 0 ..
+    rank`` is the count :func:`gcv_keep` keeps."""
+    rng = np.random.default_rng(seed)
+    left = np.linalg.qr(rng.normal(size=(rows, p)))[0]
+    right = np.linalg.qr(rng.normal(size=(p, p)))[0]
+    s = np.logspace(0, -4, p)
+    Phi = left @ np.diag(s) @ right
+    Y = Phi @ rng.normal(size=(p, 3)) + noise * rng.normal(size=(rows, 3))
+    U, s, Vt = np.linalg.svd(Phi, full_matrices=False)
+    scores = []
+    for k in range(p + 1):
+        theta = Vt[:k].T @ ((U[:, :k].T @ Y) / s[:k, None])
+        residual = np.sum((Y - Phi @ theta) ** 2)
+        scores.append(residual / (rows - k) ** 2 if k < rows else np.inf)
+    with jax.enable_x64(True):
+        keep = gcv_keep(
+            jnp.asarray(s), jnp.asarray(U.T @ Y), jnp.sum(Y**2), jnp.float64(rows)
+        )
+    assert int(np.sum(keep)) == int(np.argmin(scores))
+    assert np.all(np.diff(np.asarray(keep, int)) <= 0)  # the largest ones
+
+
 def test_a_larger_cut_off_trades_noise_free_accuracy_for_noise_robustness():
     """pi_s's closed-loop buffers on the noisy cart-pole stay near the origin, where
     sensor noise is comparable with the regressors: at the default cut-off the
     structured fit of F_A is far off, a cut-off of 1e-3 keeps the directions the noise
-    dominates nominal; without noise the default is the more accurate."""
+    dominates nominal; without noise the default is the more accurate. The cut-off
+    that cross-validation chooses per fit is as good as the better of the two on
+    both."""
     from jaxtransfer.control import linear_feedback, lqr
     from jaxtransfer.env import held_out_states
     from jaxtransfer.experiments.adaptation import episodes
     from jaxtransfer.experiments.strategies import structured_estimate
     from jaxtransfer.faults import sample
-    from jaxtransfer.identify import RCOND
+    from jaxtransfer.identify import GCV, RCOND
 
     faults = sample("diagonal", 4, 16, 0)
 
     def median_errors(preset):
-        """Median ``||F_A_hat - F_A||`` over the faults at the default cut-off and
-        at 1e-3."""
+        """Median ``||F_A_hat - F_A||`` over the faults at the default cut-off, at
+        1e-3 and by cross-validation."""
         env = make("cartpole", preset)
         K_s, _, _ = lqr(*linearize(env.system), env.Q, env.R)
         x0s = held_out_states(env, 5, 0)
@@ -236,7 +271,7 @@ def test_a_larger_cut_off_trades_noise_free_accuracy_for_noise_robustness():
             runs = episodes(env, linear_feedback, K_s, fault, x0s, keys=keys)
             return [
                 structured_estimate(env, runs, rcond=rcond)[0].F_A
-                for rcond in (RCOND, 1e-3)
+                for rcond in (RCOND, 1e-3, GCV)
             ]
 
         F_As = jax.jit(jax.vmap(estimates))(faults, jnp.arange(16))
@@ -245,7 +280,9 @@ def test_a_larger_cut_off_trades_noise_free_accuracy_for_noise_robustness():
             for F_A in F_As
         ]
 
-    default, larger = median_errors("noisy")
+    default, larger, chosen = median_errors("noisy")
     assert larger < 0.1 * default, (default, larger)
-    default, larger = median_errors("clean")
+    assert chosen < 1.1 * larger, (larger, chosen)
+    default, larger, chosen = median_errors("clean")
     assert default < 0.1 * larger, (default, larger)
+    assert chosen < 1.1 * default, (default, chosen)

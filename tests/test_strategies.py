@@ -542,10 +542,18 @@ def test_the_full_rank_gate_keeps_pi_s_where_the_buffer_leaves_the_fit_undetermi
     assert summary["strategies"]["choices"]["keep"] == 8
 
 
-def test_the_fit_cut_off_reaches_the_strategies_structured_fit(tmp_path):
+@pytest.mark.parametrize(
+    "fit_rcond, buffer_steps, below",
+    [(0.5, 0, 3), ("gcv", 2, 2)],
+    ids=["half-the-largest", "cross-validated"],
+)
+def test_the_fit_cut_off_reaches_the_strategies_structured_fit(
+    fit_rcond, buffer_steps, below, tmp_path
+):
     """``fit_rcond`` is the structured fit's cut-off: at half the largest singular
     value it keeps fewer directions than the spring's three, which the default keeps
-    (the sweep test above)."""
+    (the sweep test above). Cross-validation on two transitions keeps at most one
+    (it needs a degree of freedom left), where the default keeps the two they span."""
     from jaxtransfer.experiments import SweepConfig, run_sweep
 
     config = SweepConfig(
@@ -557,8 +565,9 @@ def test_the_fit_cut_off_reaches_the_strategies_structured_fit(tmp_path):
         bootstrap=2,
         forecast_episodes=2,
         strategy="plain,nonlinear,selected",
-        fit_rcond=0.5,
+        fit_rcond=fit_rcond,
+        buffer_steps=buffer_steps,
     )
     run_sweep(config, tmp_path, progress_fn=None)
     with np.load(tmp_path / "spring_mass" / "lqr" / "arrays.npz") as data:
-        assert np.all(data["structured_rank"] < 3)
+        assert np.all(data["structured_rank"] < below)

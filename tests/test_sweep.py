@@ -184,7 +184,8 @@ def test_unstable_and_uncontrollable_faults_give_finite_flagged_results(tmp_path
         (["--buffer-dither", "-0.1"], "buffer_dither must be a finite number >= 0"),
         (["--controller", "ppo", "--buffer-dither", "0.1"], "applies only to"),
         (["--gate-full-rank", "maybe"], "expected true or false, got 'maybe'"),
-        (["--fit-rcond", "1"], "fit_rcond must be in (0, 1), got 1.0"),
+        (["--fit-rcond", "1"], "fit_rcond must be in (0, 1) or 'gcv', got 1.0"),
+        (["--fit-rcond", "auto"], "fit_rcond must be in (0, 1) or 'gcv', got 'auto'"),
     ],
 )
 def test_sweep_rejects_bad_options(args, message, tmp_path, refused):

@@ -10,7 +10,7 @@ import math
 
 from jaxtransfer import tasks
 from jaxtransfer.experiments.base import controller as get_controller
-from jaxtransfer.identify import RCOND
+from jaxtransfer.identify import GCV, RCOND
 
 RESULTS_VERSION = 2
 """The format and meaning of a sweep's per-fault results. It is part of every
@@ -103,12 +103,13 @@ class SweepConfig:
     system's structural rank (``jaxtransfer.identify.structural_rank``): there the
     buffer leaves some of the fault's directions undetermined, and the forecasts rest
     on their nominal values."""
-    fit_rcond: float = RCOND
+    fit_rcond: float | str = RCOND
     """The strategies' structured fit cuts singular values of its regressors below
     ``fit_rcond`` times the largest (default ``jaxtransfer.identify.RCOND``, 1e-6).
     Under sensor noise a larger cut (1e-3) keeps the directions that mostly the noise
     excites nominal (``benchmarks/structured_fit_noise.py``); without noise it costs
-    accuracy."""
+    accuracy. ``gcv`` chooses the cut per fit by generalised cross-validation
+    (``jaxtransfer.identify.gcv_keep``)."""
     buffer_dither: float = 0.0
     """``lqr``, ``mpc``: the standard deviation of seeded Gaussian excitation about
     ``pi_s``'s executed (clipped) action in the buffer episodes, as a fraction of the
@@ -183,8 +184,14 @@ class SweepConfig:
         for name in ("gate_margin", "forecast_width"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0 < self.fit_rcond < 1:
-            raise ValueError(f"fit_rcond must be in (0, 1), got {self.fit_rcond}")
+        if self.fit_rcond != GCV and not (
+            isinstance(self.fit_rcond, float | int)
+            and not isinstance(self.fit_rcond, bool)
+            and 0 < self.fit_rcond < 1
+        ):
+            raise ValueError(
+                f"fit_rcond must be in (0, 1) or {GCV!r}, got {self.fit_rcond!r}"
+            )
         if not 0 <= self.buffer_dither < math.inf:
             raise ValueError(
                 f"buffer_dither must be a finite number >= 0, got {self.buffer_dither}"

@@ -128,7 +128,7 @@ def structured_estimate(
     env: Env,
     buffer: Trajectory,
     weights: jax.Array | None = None,
-    rcond: float = RCOND,
+    rcond: float | str = RCOND,
 ):
     """``(Fault, FitDiagnostics)``: the structured fit of ``buffer: (E, T, ...)``;
     ``weights: (E, T)`` counts each transition (a bootstrap resample), ``None`` takes
@@ -335,7 +335,7 @@ class GateSettings(NamedTuple):
     margin: float
     width: float
     min_rank: int = 0
-    rcond: float = RCOND
+    rcond: float | str = RCOND
 
 
 def forecast_states(env: Env, count: int, seed: int) -> jax.Array:

@@ -87,12 +87,12 @@ $DRY "$BIN/python" -m jaxtransfer.experiments.buffer_study --out $S/buffer_study
 sweep --system spacecraft --controller lqr --faults 1024 --buffer-episodes 1 \
     --family actuators $CLEAN --out $S/safe_adaptation/actuators
 # The same with the buffer excited about pi_s's executed action (docs/safety.md), in
-# two one-thread workers: a one-thread process runs jaxlib's LAPACK kernels inline,
-# where two threads can deadlock in them.
+# two workers pinned to one CPU each: a one-CPU process runs jaxlib's LAPACK kernels
+# inline, where two threads can deadlock in them.
 # shellcheck disable=SC2086
 sweep --system spacecraft --controller lqr --faults 1024 --buffer-episodes 1 \
     --family actuators $CLEAN --buffer-dither 0.1 --chunk-size 128 --workers 2 \
-    --out $S/safe_adaptation/actuators_dither
+    --pin-workers --out $S/safe_adaptation/actuators_dither
 # shellcheck disable=SC2086
 sweep --system $TWO --controller ppo --faults 1024 --buffer-episodes 1 \
     --family rotation_scale_random --finetune-budget-scale 0.25 --chunk-size 256 \
