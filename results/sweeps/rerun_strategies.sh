@@ -79,6 +79,29 @@ sweep --system cartpole "${LQR[@]}" --family diagonal --buffer-episodes 1 --pres
 sweep --system cartpole "${EVAL[@]}" --family diagonal --preset noisy $NOISY \
     --fit-rcond 1e-3 --workers 2 --out $S/fit_rcond_noisy/diagonal
 
+# The cut-off chosen per fit by cross-validation (--fit-rcond gcv) on every noisy
+# cell: seed-1 tuning sweeps, the gate tuned on them, then the seed-0 evaluation.
+GCV=(--buffer-episodes 1 --preset noisy --fit-rcond gcv --workers 2 --pin-workers)
+sweep --system $ALL "${LQR[@]}" --family diagonal "${GCV[@]}" \
+    --out $S/fit_rcond_noisy/gcv_tuning/diagonal_buffer1
+sweep --system $TWO "${LQR[@]}" --family rotation_scale_random "${GCV[@]}" \
+    --out $S/fit_rcond_noisy/gcv_tuning/rotation_scale_random_buffer1
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate $S/fit_rcond_noisy/gcv_tuning
+GCV_GATE=$(gate $S/fit_rcond_noisy/gcv_tuning/tuning.json)
+# shellcheck disable=SC2086
+sweep --system $ALL --controller lqr --faults 4096 --family diagonal "${GCV[@]}" \
+    $GCV_GATE --out $S/fit_rcond_noisy/gcv/diagonal
+# shellcheck disable=SC2086
+sweep --system $TWO --controller lqr --faults 4096 --family rotation_scale_random \
+    "${GCV[@]}" $GCV_GATE --out $S/fit_rcond_noisy/gcv/rotation_scale_random
+# Without noise: the clean cart-pole's first 256 seed-1 tuning faults with the
+# cross-validated cut-off, and the same without it.
+CHECK=(--system cartpole --controller lqr --faults 256 --seed 1 --gate-margin 0.0
+    --forecast-width 0.95 --family $S/gate_tuning/diagonal_buffer1/cartpole/lqr/arrays.npz
+    --buffer-episodes 1 --workers 2 --pin-workers)
+sweep "${CHECK[@]}" --fit-rcond gcv --out $S/fit_rcond_clean/gcv_tuning256
+sweep "${CHECK[@]}" --chunk-size 128 --out $S/fit_rcond_clean/default_tuning256
+
 # 4. How much data: the buffer study.
 $DRY "$BIN/python" -m jaxtransfer.experiments.buffer_study --out $S/buffer_study
 
