@@ -273,10 +273,10 @@ def gcv_keep(
     residual sum of squares :math:`r_k = \|Y\|^2 - \sum_{i<k} \|u_i^T Y\|^2`, and
     the fit has ``k`` degrees of freedom per target column, so the kept count
     minimises :math:`r_k / (N - k)^2` over ``k = 0 .. rank`` (the rank at
-    :data:`RCOND`; ``k = 0`` is the nominal model). A direction is kept where it
-    explains more of the targets than noise fitting ``k`` more parameters would:
-    noise-free data keep every determined direction, noisy data drop those that
-    mostly the noise excites. In float64, inside the fit.
+    :data:`RCOND`; ``k = 0`` is the nominal model). A direction is kept where the
+    residual it removes outweighs the degree of freedom it costs: noise-free data
+    keep (nearly) every determined direction, noisy data drop those that mostly the
+    noise excites. In float64, inside the fit.
 
     Args:
         s: ``(p,)`` singular values, descending.
