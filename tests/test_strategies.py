@@ -1,6 +1,7 @@
 """Safe-adaptation strategies: the transforms' closed forms, the refinement, the gate."""
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -121,10 +122,12 @@ def test_the_gate_keeps_pi_s_unless_a_lower_bound_clears_the_tolerance():
     assert int(choice) == -1
 
 
+@pytest.mark.parametrize("episodes", [0, 40], ids=["forecast", "predictive"])
 @pytest.mark.parametrize("margin", [0.0, 0.7, 3.0])
-def test_the_offline_gate_is_the_sweeps_gate(margin):
+def test_the_offline_gate_is_the_sweeps_gate(margin, episodes):
     """safety.regate (NumPy, from arrays.npz) against strategies.select (the sweep's
-    gate), on random forecasts whose per-state spread is what a margin weighs."""
+    gate), on random forecasts whose per-state spread is what a margin weighs, with
+    and without the evaluation episodes' share of it."""
     from jaxtransfer.experiments import safety
 
     rng = np.random.default_rng(1)
@@ -150,14 +153,64 @@ def test_the_offline_gate_is_the_sweeps_gate(margin):
             returns=arrays["forecast_source_returns"][i],
             draws=arrays["forecast_source_draws"][i],
         )
-        return int(strategies.select(candidates, source, margin, metrics.tolerance))
+        return int(
+            strategies.select(candidates, source, margin, metrics.tolerance, episodes)
+        )
 
     expected = [gate(i) for i in range(N)]
     assert len(set(expected)) > 1  # the margin decides on some faults
     # On the broken faults the others compete as if executed forecast a disaster.
     hopeless = arrays | {"forecast_executed_returns": np.full((N, K), -1e9)}
     assert [expected[i] for i in broken] == [gate(i, hopeless) for i in broken]
-    np.testing.assert_array_equal(safety.regate(arrays, margin), expected)
+    np.testing.assert_array_equal(
+        safety.regate(arrays, margin, episodes=episodes), expected
+    )
+    if margin > 0:  # the evaluation episodes' share widens the bound
+        assert not np.array_equal(
+            safety.regate(arrays, margin, episodes=40 - episodes), expected
+        )
+
+
+def test_the_predictive_gate_reaches_the_sweep(tmp_path, capsys):
+    """``gate_predictive`` makes the sweep's gate count the evaluation episodes: its
+    choices are the offline predictive gate's, and no candidate is deployed that the
+    forecast-only gate at the same margin keeps out. ``python -m
+    jaxtransfer.experiments.regate`` prints the summary's own rates for the sweep's
+    gate, and refuses a file that is not there."""
+    from jaxtransfer.experiments import SweepConfig, regate, run_sweep, safety
+
+    config = SweepConfig(
+        system="spring_mass",
+        controller="lqr",
+        family="rotation_scale_random",
+        faults=8,
+        chunk_size=8,
+        bootstrap=2,
+        forecast_episodes=4,
+        strategy="plain,ce,selected",
+        gate_predictive=True,
+    )
+    run_sweep(config, tmp_path, progress_fn=None)
+    with np.load(tmp_path / "spring_mass" / "lqr" / "arrays.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    episodes = arrays["returns_source"].shape[-1]
+    np.testing.assert_array_equal(
+        arrays["selected_choice"],
+        safety.regate(arrays, config.gate_margin, episodes=episodes),
+    )
+    plain_gate = safety.regate(arrays, config.gate_margin)
+    assert np.all((arrays["selected_choice"] == -1) | (plain_gate >= 0))
+    summary = json.loads(
+        (tmp_path / "spring_mass" / "lqr" / "summary.json").read_text()
+    )
+    path = str(tmp_path / "spring_mass" / "lqr" / "arrays.npz")
+    regate.main(["--margin", str(config.gate_margin), "--predictive", path])
+    row = capsys.readouterr().out.splitlines()[-1].split(" | ")
+    harmful = summary["strategies"]["selected_vs_source"]["harmful"]["rate"]
+    assert row[1].startswith(f"{harmful:.4f}")
+    with pytest.raises(SystemExit):
+        regate.main(["--margin", "1", str(tmp_path / "missing.npz")])
+    assert "no such file" in capsys.readouterr().err
 
 
 def test_a_sweep_with_every_strategy_records_forecasts_and_the_choice(tmp_path):

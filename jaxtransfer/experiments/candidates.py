@@ -38,6 +38,7 @@ OPTIONS = (
     "refine_steps",
     "gate_full_rank",
     "fit_rcond",
+    "gate_predictive",
 )
 """The :class:`~jaxtransfer.experiments.SweepConfig` fields of the strategies."""
 
@@ -86,6 +87,7 @@ def gate_settings(env: Env, config) -> GateSettings:
             else 0
         ),
         rcond=config.fit_rcond,
+        predictive=config.gate_predictive,
     )
 
 

@@ -20,7 +20,7 @@ another buffer, a fixed bug), and not for a change that leaves results bit-ident
 A change to the safe-adaptation strategies alone bumps
 :data:`~jaxtransfer.experiments.strategies.STRATEGIES_VERSION` instead."""
 
-LATER_FIELDS = ("gate_full_rank", "buffer_dither", "fit_rcond")
+LATER_FIELDS = ("gate_full_rank", "buffer_dither", "fit_rcond", "gate_predictive")
 """Fields added after sweeps were committed: they enter the fingerprint only where set
 to other than their default, whose results are those of the code before them."""
 COMMON_FIELDS = (
@@ -103,6 +103,10 @@ class SweepConfig:
     system's structural rank (``jaxtransfer.identify.structural_rank``): there the
     buffer leaves some of the fault's directions undetermined, and the forecasts rest
     on their nominal values."""
+    gate_predictive: bool = False
+    """The gate's spread also counts the sampling of the evaluation episodes' initial
+    states, as the forecast interval does: its lower bound is then on the gain that
+    the mean over the evaluation episodes realises, not on the forecast's own mean."""
     fit_rcond: float | str = RCOND
     """The strategies' structured fit cuts singular values of its regressors below
     ``fit_rcond`` times the largest (default ``jaxtransfer.identify.RCOND``, 1e-6).
@@ -195,6 +199,10 @@ class SweepConfig:
         if not 0 <= self.buffer_dither < math.inf:
             raise ValueError(
                 f"buffer_dither must be a finite number >= 0, got {self.buffer_dither}"
+            )
+        if not isinstance(self.gate_predictive, bool):
+            raise ValueError(
+                f"gate_predictive must be True or False, got {self.gate_predictive!r}"
             )
         if not isinstance(self.gate_full_rank, bool):
             raise ValueError(

@@ -38,10 +38,13 @@ def keep_where_undetermined(arrays: dict, choice: np.ndarray, min_rank: int):
     return np.where(arrays["structured_rank"] < min_rank, -1, choice)
 
 
-def regate(arrays: dict, margin: float, min_rank: int = 0) -> np.ndarray:
+def regate(
+    arrays: dict, margin: float, min_rank: int = 0, episodes: int = 0
+) -> np.ndarray:
     """The gate's choice per fault for ``margin`` (``-1``: keep ``pi_s``), as the
     sweep's gate computes it (:func:`~jaxtransfer.experiments.strategies.select`),
-    keeping ``pi_s`` below ``min_rank``."""
+    keeping ``pi_s`` below ``min_rank``; ``episodes > 0``: the predictive gate's
+    spread, over that many evaluation episodes."""
     names = candidates_in(arrays)
     paired = lambda kind: np.stack(  # noqa: E731  (N, C, K or B), paired with pi_s
         [
@@ -51,7 +54,8 @@ def regate(arrays: dict, margin: float, min_rank: int = 0) -> np.ndarray:
         1,
     )
     gains, draws = paired("returns"), paired("draws")
-    sigma = np.sqrt(draws.var(-1) + gains.var(-1) / gains.shape[-1])
+    samples = 1.0 / gains.shape[-1] + (1.0 / episodes if episodes else 0.0)
+    sigma = np.sqrt(draws.var(-1) + gains.var(-1) * samples)
     lower = gains.mean(-1) - margin * sigma
     lower = np.where(np.isfinite(lower), lower, -np.inf)
     best = lower.argmax(1)
@@ -92,7 +96,12 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float | None:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
-def report(arrays: dict, margin: float | None = None, min_rank: int = 0) -> dict:
+def report(
+    arrays: dict,
+    margin: float | None = None,
+    min_rank: int = 0,
+    predictive: bool = False,
+) -> dict:
     """The strategies' summary: the gate's harmful / positive / tie rates against
     ``pi_s`` (intervals as every rate), the mean captured gain ``clip((J_sel - J_s) /
     (J_best - J_s), 0, 1)`` and the keep rate on faults where the hindsight-best
@@ -102,7 +111,8 @@ def report(arrays: dict, margin: float | None = None, min_rank: int = 0) -> dict
 
     ``margin`` re-gates offline (:func:`regate`); the sweep's own choice otherwise.
     ``min_rank`` keeps ``pi_s`` where the structured fit's rank is below it
-    (:func:`keep_where_undetermined`).
+    (:func:`keep_where_undetermined`); ``predictive`` re-gates with the spread over
+    the sweep's evaluation episodes (``--gate-predictive``).
     """
     names = candidates_in(arrays)
     if not names or "selected_choice" not in arrays:
@@ -110,7 +120,8 @@ def report(arrays: dict, margin: float | None = None, min_rank: int = 0) -> dict
     if margin is None:
         choice = keep_where_undetermined(arrays, arrays["selected_choice"], min_rank)
     else:
-        choice = regate(arrays, margin, min_rank)
+        episodes = arrays["returns_source"].shape[-1] if predictive else 0
+        choice = regate(arrays, margin, min_rank, episodes)
     J_s, D_s = arrays["returns_source"].mean(-1), arrays["diverged_source"]
     J_sel, D_sel = realised(arrays, choice)
     J = {c: arrays[f"returns_{_name(c)}"].mean(-1) for c in names}
@@ -174,12 +185,13 @@ def coverage_at(arrays: dict, width: float) -> dict[str, float]:
     return out
 
 
-def tune(paths: list[Path]) -> dict:
+def tune(paths: list[Path], predictive: bool = False) -> dict:
     """The margin and width on a tuning sweep's ``arrays.npz`` files: the smallest
-    margin whose gate is harmful on at most :data:`HARM_TARGET` of the faults in every
-    file (from a grid; its largest, with ``harm_target_met`` false, where none is),
-    and the width whose intervals cover closest to 90 % of the faults over all
-    candidates and files (``coverage``: that mean)."""
+    margin whose gate (``predictive``: with the spread over the evaluation episodes)
+    is harmful on at most :data:`HARM_TARGET` of the faults in every file (from a
+    grid; its largest, with ``harm_target_met`` false, where none is), and the width
+    whose intervals cover closest to 90 % of the faults over all candidates and files
+    (``coverage``: that mean)."""
     sweeps = {}
     for path in paths:
         with np.load(path) as data:
@@ -187,7 +199,9 @@ def tune(paths: list[Path]) -> dict:
     margins = np.round(np.arange(0.0, 6.01, 0.25), 2)
     harms = {
         float(m): {
-            p: report(a, float(m))["selected_vs_source"]["harmful"]["rate"]
+            p: report(a, float(m), predictive=predictive)["selected_vs_source"][
+                "harmful"
+            ]["rate"]
             for p, a in sweeps.items()
         }
         for m in margins
@@ -204,6 +218,7 @@ def tune(paths: list[Path]) -> dict:
     width = min(coverage, key=lambda w: abs(coverage[w] - 0.9))
     return {
         "margin": margin,
+        "predictive": predictive,
         "width": width,
         "harm_target_met": bool(safe),
         "coverage": coverage[width],

@@ -278,19 +278,27 @@ def interval(f: Forecast, episodes: int, width: float) -> tuple[jax.Array, jax.A
 
 
 def select(
-    candidates: Forecast, source: Forecast, margin: float, tolerance: Callable
+    candidates: Forecast,
+    source: Forecast,
+    margin: float,
+    tolerance: Callable,
+    episodes: int = 0,
 ) -> jax.Array:
     """The gate: the index of the candidate (stacked ``Forecast``, leading axis ``C``)
     whose paired lower bound ``gain - margin * sigma`` is best, where ``gain`` is the
     forecast mean gain over ``pi_s`` on the same fresh states and ``sigma^2`` is the
     bootstrap variance of the paired gain plus its sampling variance over the ``K``
-    states; ``-1`` (keep ``pi_s``) unless that bound beats ``tolerance(mean_s)``. A
-    candidate whose bound is not finite (a non-finite model) is never chosen."""
+    states (and, with ``episodes > 0``, over that many evaluation states as well, as
+    :func:`spread` counts them: the bound is then on the gain a mean over
+    ``episodes`` evaluation episodes realises); ``-1`` (keep ``pi_s``) unless that
+    bound beats ``tolerance(mean_s)``. A candidate whose bound is not finite (a
+    non-finite model) is never chosen."""
     gains = candidates.returns - source.returns[None]  # (C, K) paired per state
     K = gains.shape[-1]
     gain = gains.mean(-1)
     model = jnp.var(candidates.draws - source.draws[None], axis=-1)
-    sigma = jnp.sqrt(model + jnp.var(gains, -1) / K)
+    samples = 1.0 / K + (1.0 / episodes if episodes else 0.0)
+    sigma = jnp.sqrt(model + jnp.var(gains, -1) * samples)
     lower = gain - margin * sigma
     lower = jnp.where(jnp.isfinite(lower), lower, -jnp.inf)
     best = jnp.argmax(lower)
@@ -324,6 +332,8 @@ class GateSettings(NamedTuple):
         min_rank: the gate keeps ``pi_s`` where the structured fit's rank is below
             this (the system's :func:`~jaxtransfer.identify.structural_rank`: the
             buffer leaves some fault directions undetermined); 0: never.
+        predictive: the gate's spread also counts the evaluation episodes' states
+            (:func:`select` with ``episodes``).
         rcond: the structured fit's relative singular-value cut-off (its main fit
             and refits, and the estimate ``nonlinear`` and ``refined`` use).
 
@@ -336,6 +346,7 @@ class GateSettings(NamedTuple):
     width: float
     min_rank: int = 0
     rcond: float | str = RCOND
+    predictive: bool = False
 
 
 def forecast_states(env: Env, count: int, seed: int) -> jax.Array:
@@ -429,7 +440,13 @@ def run_strategies(
     names = list(candidates)
     stacked = jax.tree.map(lambda *f: jnp.stack(f), *(forecasts[n] for n in names))
     tolerance = lambda J: metrics.REL_TOL * jnp.abs(J) + metrics.ABS_TOL  # noqa: E731
-    choice = select(stacked, forecasts["source"], gate.margin, tolerance)
+    choice = select(
+        stacked,
+        forecasts["source"],
+        gate.margin,
+        tolerance,
+        episodes if gate.predictive else 0,
+    )
     if gate.min_rank:
         choice = jnp.where(fit.rank < gate.min_rank, -1, choice)
     returns = jnp.stack([realised["source"][0], *(realised[n][0] for n in names)])

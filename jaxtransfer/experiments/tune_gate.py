@@ -1,5 +1,6 @@
 """Choose the gate's margin and interval width on a tuning sweep's arrays
-(:func:`~jaxtransfer.experiments.safety.tune`) and write ``<folder>/tuning.json``:
+(:func:`~jaxtransfer.experiments.safety.tune`) and write ``<folder>/tuning.json``
+(``--predictive``: for ``--gate-predictive``, ``tuning_predictive.json``):
 
     python -m jaxtransfer.experiments.tune_gate results/sweeps/gate_tuning
 
@@ -17,12 +18,20 @@ from jaxtransfer.experiments.safety import tune
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("folder", type=Path, help="the tuning sweeps' parent folder")
-    folder = parser.parse_args(argv).folder
+    parser.add_argument(
+        "--predictive",
+        action="store_true",
+        help="tune the gate of --gate-predictive (its spread over the evaluation "
+        "episodes too); writes tuning_predictive.json",
+    )
+    args = parser.parse_args(argv)
+    folder = args.folder
     paths = sorted(folder.glob("**/lqr/arrays.npz"))
     if not paths:
         parser.error(f"no **/lqr/arrays.npz under {folder}")
-    result = tune(paths)
-    (folder / "tuning.json").write_text(json.dumps(result, indent=1) + "\n")
+    result = tune(paths, args.predictive)
+    name = "tuning_predictive.json" if args.predictive else "tuning.json"
+    (folder / name).write_text(json.dumps(result, indent=1) + "\n")
     missed = "" if result["harm_target_met"] else " (no margin meets the harm target)"
     print(
         f"margin {result['margin']}{missed}, width {result['width']} (mean coverage "
