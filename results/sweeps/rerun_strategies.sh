@@ -42,10 +42,12 @@ sweep --system $ALL "${LQR[@]}" --family diagonal --buffer-episodes 1 --preset n
 sweep --system $TWO "${LQR[@]}" --family rotation_scale_random --buffer-episodes 1 \
     --preset noisy --workers 2 --out $S/gate_tuning_noisy/rotation_scale_random_buffer1
 
-# 2. The gate's margin and the forecast's width, tuned on seed 1 (tuning.json).
+# 2. The gate's margin and the forecast's width, tuned on seed 1 (tuning.json; with
+# --predictive, tuning_predictive.json, for --gate-predictive).
 for folder in $S/gate_tuning $S/gate_tuning_noisy; do
     $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate "$folder"
 done
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --predictive $S/gate_tuning
 gate() {  # --gate-margin and --forecast-width from a tuning.json
     if [ -n "$DRY" ]; then echo "--gate-margin <margin of $1> --forecast-width <width>"
     else "$BIN/python" -c "import json, sys; t = json.load(open(sys.argv[1]));
@@ -87,6 +89,8 @@ sweep --system $ALL "${LQR[@]}" --family diagonal "${GCV[@]}" \
 sweep --system $TWO "${LQR[@]}" --family rotation_scale_random "${GCV[@]}" \
     --out $S/fit_rcond_noisy/gcv_tuning/rotation_scale_random_buffer1
 $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate $S/fit_rcond_noisy/gcv_tuning
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --predictive \
+    $S/fit_rcond_noisy/gcv_tuning
 GCV_GATE=$(gate $S/fit_rcond_noisy/gcv_tuning/tuning.json)
 # shellcheck disable=SC2086
 sweep --system $ALL --controller lqr --faults 4096 --family diagonal "${GCV[@]}" \
@@ -116,6 +120,13 @@ sweep --system spacecraft --controller lqr --faults 1024 --buffer-episodes 1 \
 sweep --system spacecraft --controller lqr --faults 1024 --buffer-episodes 1 \
     --family actuators $CLEAN --buffer-dither 0.1 --chunk-size 128 --workers 2 \
     --pin-workers --out $S/safe_adaptation/actuators_dither
+# The dithered spacecraft's own seed-1 tuning sweep, and its gates (both kinds).
+sweep --system spacecraft "${LQR[@]}" --family actuators --buffer-episodes 1 \
+    --buffer-dither 0.1 --chunk-size 128 --workers 2 --pin-workers \
+    --out $S/gate_tuning_actuators/actuators_dither_buffer1
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate $S/gate_tuning_actuators
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --predictive \
+    $S/gate_tuning_actuators
 # shellcheck disable=SC2086
 sweep --system $TWO --controller ppo --faults 1024 --buffer-episodes 1 \
     --family rotation_scale_random --finetune-budget-scale 0.25 --chunk-size 256 \
