@@ -211,6 +211,9 @@ def test_the_predictive_gate_reaches_the_sweep(tmp_path, capsys):
     with pytest.raises(SystemExit):
         regate.main(["--margin", "1", str(tmp_path / "missing.npz")])
     assert "no such file" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        regate.main(["--margin", "-1", path])
+    assert "--margin must be >= 0, got -1.0" in capsys.readouterr().err
 
 
 def test_a_sweep_with_every_strategy_records_forecasts_and_the_choice(tmp_path):

@@ -37,6 +37,10 @@ def main(argv: list[str] | None = None) -> None:
         help="keep pi_s where the structured fit's rank is below this (0: never)",
     )
     args = parser.parse_args(argv)
+    if not args.margin >= 0:
+        parser.error(f"--margin must be >= 0, got {args.margin}")
+    if args.min_rank < 0:
+        parser.error(f"--min-rank must be >= 0, got {args.min_rank}")
     missing = [str(f) for f in args.files if not f.is_file()]
     if missing:
         parser.error(f"no such file: {', '.join(missing)}")
