@@ -37,14 +37,27 @@ def _relative(old: np.ndarray, new: np.ndarray) -> np.ndarray:
 
 
 def pair_agreement(old: Path, new: Path) -> dict:
-    """Per policy: faults whose mean return moved, and the largest rate change."""
+    """Per policy: faults whose mean return moved, and the largest rate change; where
+    both ran the strategies, also faults whose gate choice or structured-fit rank
+    differ, and per candidate the largest relative move of its forecast mean."""
     with np.load(old / "arrays.npz") as a, np.load(new / "arrays.npz") as b:
-        keys = sorted(
-            k for k in set(a.files) & set(b.files) if k.startswith("returns_")
-        )
+        shared = set(a.files) & set(b.files)
         returns = {
             k.removeprefix("returns_"): _relative(a[k].mean(-1), b[k].mean(-1))
-            for k in keys
+            for k in sorted(shared)
+            if k.startswith("returns_")
+        }
+        differ = {
+            f"faults_{k}_differs": int((a[k] != b[k]).sum())
+            for k in ("selected_choice", "structured_rank")
+            if k in shared
+        }
+        forecasts = {
+            k.removeprefix("forecast_"): float(_relative(a[k], b[k]).max())
+            for k in sorted(shared)
+            if k.startswith("forecast_")
+            and a[k].ndim == 1
+            and not k.endswith(("_low", "_high"))
         }
     moved = {
         name: {f"above_{t:g}": int((rel > t).sum()) for t in THRESHOLDS}
@@ -61,8 +74,9 @@ def pair_agreement(old: Path, new: Path) -> dict:
         for o in OUTCOMES
     )
     faults = len(next(iter(returns.values())))
+    strategies = differ | ({"largest_forecast_move": forecasts} if forecasts else {})
     return {"faults": faults, "mean_return_moved": moved,
-            "largest_rate_change": largest_rate_change}  # fmt: skip
+            "largest_rate_change": largest_rate_change} | strategies  # fmt: skip
 
 
 def precision_check(system: str, old: Path, new: Path, sample: int, seed: int) -> dict:

@@ -419,6 +419,16 @@ NOISE_STREAMS = {"evaluation": 0, "buffer": 1, "source": 2, "forecast": 3, "refi
 """The noise streams of a sweep: each set of episodes draws from its own."""
 
 
+def episode_keys(
+    seed: int, stream: int, count: int, index: jax.Array | int = 0
+) -> jax.Array:
+    """``(count,)`` keys of fault ``index``'s episodes in key stream ``stream``:
+    episode ``e``'s is ``fold_in(fold_in(fold_in(key(seed), stream), index), e)``."""
+    base = jax.random.fold_in(jax.random.key(seed), stream)
+    base = jax.random.fold_in(base, index)
+    return jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.arange(count))
+
+
 def noise_keys(
     env: Env, seed: int, stream: str, count: int, index: jax.Array | int = 0
 ) -> jax.Array | None:
@@ -432,6 +442,4 @@ def noise_keys(
     """
     if not env.noisy:
         return None
-    base = jax.random.fold_in(jax.random.key(seed), 100 + NOISE_STREAMS[stream])
-    base = jax.random.fold_in(base, index)
-    return jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.arange(count))
+    return episode_keys(seed, 100 + NOISE_STREAMS[stream], count, index)

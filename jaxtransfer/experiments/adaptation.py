@@ -27,6 +27,7 @@ from jaxtransfer.rollout import (
     StatefulPolicy,
     Trajectory,
     as_stateful,
+    episode_keys,
     flatten_episodes,
     rollout,
 )
@@ -58,9 +59,7 @@ the strategies' and the noise's): fault ``i``'s episode ``e`` draws from
 
 def dither_keys(seed: int, count: int, index: jax.Array) -> jax.Array:
     """``(count,)`` dither keys of fault ``index``'s buffer episodes."""
-    key = jax.random.fold_in(jax.random.key(seed), DITHER_STREAM)
-    key = jax.random.fold_in(key, index)
-    return jax.vmap(lambda e: jax.random.fold_in(key, e))(jnp.arange(count))
+    return episode_keys(seed, DITHER_STREAM, count, index)
 
 
 def dithered(policy: AnyPolicy, std: float, limit: float = jnp.inf) -> StatefulPolicy:

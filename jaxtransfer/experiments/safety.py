@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxtransfer import metrics
-from jaxtransfer.experiments.strategies import CANDIDATES
+from jaxtransfer.experiments.strategies import CANDIDATES, sampling_factor
 
 ARRAY_NAMES = {"plain": "transfer_identified", "ce": "certainty_equivalent"}
 """The arrays of the candidates the experiments already evaluate under other names."""
@@ -54,7 +54,7 @@ def regate(
         1,
     )
     gains, draws = paired("returns"), paired("draws")
-    samples = 1.0 / gains.shape[-1] + (1.0 / episodes if episodes else 0.0)
+    samples = sampling_factor(gains.shape[-1], episodes)
     sigma = np.sqrt(draws.var(-1) + gains.var(-1) * samples)
     lower = gains.mean(-1) - margin * sigma
     lower = np.where(np.isfinite(lower), lower, -np.inf)
@@ -178,7 +178,7 @@ def coverage_at(arrays: dict, width: float) -> dict[str, float]:
     out = {}
     for c in candidates_in(arrays):
         returns = arrays[f"forecast_{c}_returns"]
-        sampling = returns.var(-1) * (1.0 / returns.shape[-1] + 1.0 / episodes)
+        sampling = returns.var(-1) * sampling_factor(returns.shape[-1], episodes)
         sigma = np.sqrt(arrays[f"forecast_{c}_draws"].var(-1) + sampling)
         J = arrays[f"returns_{_name(c)}"].mean(-1)
         out[c] = float(np.mean(np.abs(J - returns.mean(-1)) <= width * sigma))

@@ -261,13 +261,19 @@ def forecast(
     return Forecast(returns=returns[0], draws=returns[1:].mean(-1))
 
 
+def sampling_factor(states: int, episodes: int = 0) -> float:
+    """The factor on the variance of returns over initial states that gives a
+    forecast's sampling variance: ``1/states`` for the forecast's own mean, plus
+    ``1/episodes`` (when ``episodes > 0``) for the evaluation mean it forecasts."""
+    return 1.0 / states + (1.0 / episodes if episodes else 0.0)
+
+
 def spread(f: Forecast, episodes: int) -> jax.Array:
     """The standard deviation of the error of ``f.mean`` as a forecast of a mean over
     ``episodes`` evaluation episodes: the model's (the bootstrap spread) and the two
     samples of initial states' (``K`` forecast states, ``episodes`` evaluation
     ones)."""
-    K = f.returns.shape[-1]
-    sampling = jnp.var(f.returns, -1) * (1.0 / K + 1.0 / episodes)
+    sampling = jnp.var(f.returns, -1) * sampling_factor(f.returns.shape[-1], episodes)
     return jnp.sqrt(jnp.var(f.draws, -1) + sampling)
 
 
@@ -294,10 +300,9 @@ def select(
     bound beats ``tolerance(mean_s)``. A candidate whose bound is not finite (a
     non-finite model) is never chosen."""
     gains = candidates.returns - source.returns[None]  # (C, K) paired per state
-    K = gains.shape[-1]
     gain = gains.mean(-1)
     model = jnp.var(candidates.draws - source.draws[None], axis=-1)
-    samples = 1.0 / K + (1.0 / episodes if episodes else 0.0)
+    samples = sampling_factor(gains.shape[-1], episodes)
     sigma = jnp.sqrt(model + jnp.var(gains, -1) * samples)
     lower = gain - margin * sigma
     lower = jnp.where(jnp.isfinite(lower), lower, -jnp.inf)

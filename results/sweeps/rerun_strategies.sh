@@ -105,6 +105,9 @@ CHECK=(--system cartpole --controller lqr --faults 256 --seed 1 --gate-margin 0.
     --buffer-episodes 1 --workers 2 --pin-workers)
 sweep "${CHECK[@]}" --fit-rcond gcv --out $S/fit_rcond_clean/gcv_tuning256
 sweep "${CHECK[@]}" --chunk-size 128 --out $S/fit_rcond_clean/default_tuning256
+$DRY "$BIN/python" benchmarks/sweep_agreement.py $S/fit_rcond_clean/default_tuning256 \
+    $S/fit_rcond_clean/gcv_tuning256 \
+    --out results/benchmarks/sweep_agreement_fit_rcond_clean.json
 
 # 4. How much data: the buffer study.
 $DRY "$BIN/python" -m jaxtransfer.experiments.buffer_study --out $S/buffer_study
