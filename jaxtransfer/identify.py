@@ -312,11 +312,13 @@ def structural_rank(system, params, rcond: float = RCOND) -> int:
     directions at their nominal values, undetermined by the data."""
     n, m = system.state_dim, system.action_dim
     rng = np.random.default_rng(0)
-    rows = []
+    x = jnp.asarray(rng.uniform(-1, 1, (8 * n, n)), jnp.float32)
+    u = jnp.asarray(rng.uniform(-1, 1, (8 * n, m)), jnp.float32)
     with jax.ensure_compile_time_eval():
-        for x, u in zip(rng.uniform(-1, 1, (8 * n, n)), rng.uniform(-1, 1, (8 * n, m))):
-            x, u = jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)
-            f, g = system.drift(params, x), system.input_field(params, x)
-            rows.append(np.concatenate([np.asarray(f), np.asarray(g @ u)]))
-    s = np.linalg.svd(np.asarray(rows, np.float64), compute_uv=False)
+        f = jax.vmap(system.drift, (None, 0))(params, x)
+        g = jax.vmap(system.input_field, (None, 0))(params, x)
+        rows = np.concatenate(
+            [np.asarray(f), np.asarray(jnp.einsum("bnm,bm->bn", g, u))], 1
+        )
+    s = np.linalg.svd(rows.astype(np.float64), compute_uv=False)
     return int(np.sum(s > rcond * s[0]))
