@@ -312,9 +312,9 @@ def structural_rank(system, params, rcond: float = RCOND) -> int:
     directions at their nominal values, undetermined by the data."""
     n, m = system.state_dim, system.action_dim
     rng = np.random.default_rng(0)
-    x = jnp.asarray(rng.uniform(-1, 1, (8 * n, n)), jnp.float32)
-    u = jnp.asarray(rng.uniform(-1, 1, (8 * n, m)), jnp.float32)
     with jax.ensure_compile_time_eval():
+        x = jnp.asarray(rng.uniform(-1, 1, (8 * n, n)), jnp.float32)
+        u = jnp.asarray(rng.uniform(-1, 1, (8 * n, m)), jnp.float32)
         f = jax.vmap(system.drift, (None, 0))(params, x)
         g = jax.vmap(system.input_field, (None, 0))(params, x)
         rows = np.concatenate(
