@@ -186,6 +186,10 @@ def test_unstable_and_uncontrollable_faults_give_finite_flagged_results(tmp_path
         (["--gate-full-rank", "maybe"], "expected true or false, got 'maybe'"),
         (["--fit-rcond", "1"], "fit_rcond must be in (0, 1) or 'gcv', got 1.0"),
         (["--fit-rcond", "auto"], "fit_rcond must be in (0, 1) or 'gcv', got 'auto'"),
+        (
+            ["--preset", "paper", "--states-per-fault", "true"],
+            "states_per_fault needs the 'jax' initial-state stream",
+        ),
     ],
 )
 def test_sweep_rejects_bad_options(args, message, tmp_path, refused):
@@ -236,6 +240,34 @@ def test_sweep_killed_after_one_pair_resumes_in_its_folder(tmp_path, monkeypatch
     monkeypatch.setattr(experiments, "run_sweep", real_run_sweep)
     assert main(argv) == 0
     assert (tmp_path / "spring_mass" / "lqr" / "arrays.npz").exists()
+
+
+def test_states_per_fault_are_each_faults_own_under_any_chunking(tmp_path):
+    """With ``states_per_fault`` fault ``i``'s evaluation episodes start from states
+    drawn from its index: not the shared ones, different per fault, and the same
+    whatever chunk the fault falls in."""
+    from jaxtransfer.control import linear_feedback
+    from jaxtransfer.experiments import lqr
+    from jaxtransfer.experiments.adaptation import fault_states
+    from jaxtransfer.rollout import episode_returns
+
+    config = _config(faults=6, chunk_size=3, states_per_fault=True)
+    run_sweep(config, tmp_path / "three", progress_fn=None)
+    other = _config(faults=6, chunk_size=6, states_per_fault=True)
+    run_sweep(other, tmp_path / "six", progress_fn=None)
+    arrays, six = _arrays(tmp_path / "three"), _arrays(tmp_path / "six")
+    for key in arrays:
+        np.testing.assert_allclose(six[key], arrays[key], rtol=1e-5, err_msg=key)
+
+    env = make("spring_mass", "clean")
+    context = lqr.context(env, config, None)
+    states = [fault_states(env, config, context, i)["x0s"] for i in (4, 5)]
+    assert states[0].shape == context["x0s"].shape
+    assert not np.allclose(states[0], states[1])
+    assert not np.allclose(states[0], context["x0s"])
+    fault = faults.Fault(F_A=arrays["F_A"][4], F_B=arrays["F_B"][4])
+    own = episode_returns(env, linear_feedback, context["K_s"], fault, states[0])
+    np.testing.assert_allclose(arrays["returns_source"][4], own, rtol=1e-5)
 
 
 def test_two_host_devices_give_the_same_arrays(tmp_path):

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxtransfer._linalg import matmul
-from jaxtransfer.env import Env, held_out_states, initial_states
+from jaxtransfer.env import Env, held_out_states, initial_states, sample_initial_states
 from jaxtransfer.faults import Fault, no_fault
 from jaxtransfer.identify import FitDiagnostics, estimate_fault, fit_linear_core
 from jaxtransfer.rollout import (
@@ -49,6 +49,33 @@ def start_states(env: Env, config) -> tuple[jax.Array, jax.Array]:
     if config.held_out_buffer:
         return x0s, held_out_states(env, count, config.seed)
     return x0s, x0s[:count]
+
+
+FAULT_STATES_STREAM = 400
+"""The key stream of the states each fault draws for itself with
+``config.states_per_fault``: fault ``i``'s evaluation, buffer and forecast states
+come from ``fold_in(fold_in(fold_in(key(seed), FAULT_STATES_STREAM), i), j)``, ``j =
+0, 1, 2`` (apart from every other stream)."""
+
+
+def fault_states(env: Env, config, context: dict, index: jax.Array) -> dict:
+    """``context`` with fault ``index``'s own ``x0s: (E, n)``, ``x0s_buffer`` and
+    ``x0s_forecast`` (the shapes of the shared ones) where ``config.states_per_fault``
+    (else ``context``). The source model stays the one fitted on ``P_s`` once."""
+    if not config.states_per_fault:
+        return context
+    key = jax.random.fold_in(jax.random.key(config.seed), FAULT_STATES_STREAM)
+    key = jax.random.fold_in(key, index)
+    names = ("x0s", "x0s_buffer", "x0s_forecast")
+    own = {
+        name: sample_initial_states(
+            env, jax.random.fold_in(key, j), context[name].shape[:1]
+        )
+        for j, name in enumerate(names)
+    }
+    if not config.held_out_buffer:  # the buffer reuses the first evaluation states
+        own["x0s_buffer"] = own["x0s"][: context["x0s_buffer"].shape[0]]
+    return context | own
 
 
 DITHER_STREAM = 300

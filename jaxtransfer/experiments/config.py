@@ -20,7 +20,13 @@ another buffer, a fixed bug), and not for a change that leaves results bit-ident
 A change to the safe-adaptation strategies alone bumps
 :data:`~jaxtransfer.experiments.strategies.STRATEGIES_VERSION` instead."""
 
-LATER_FIELDS = ("gate_full_rank", "buffer_dither", "fit_rcond", "gate_predictive")
+LATER_FIELDS = (
+    "gate_full_rank",
+    "buffer_dither",
+    "fit_rcond",
+    "gate_predictive",
+    "states_per_fault",
+)
 """Fields added after sweeps were committed: they enter the fingerprint only where set
 to other than their default, whose results are those of the code before them."""
 COMMON_FIELDS = (
@@ -33,6 +39,7 @@ COMMON_FIELDS = (
     "buffer_episodes",
     "source_episodes",
     "held_out_buffer",
+    "states_per_fault",
 )
 """The fields every controller's results depend on; the rest belong to the
 controllers that list them in ``Experiment.options`` (and ``chunk_size`` and
@@ -70,6 +77,12 @@ class SweepConfig:
     held_out_buffer: bool = True
     """Identification episodes start from draws apart from the evaluation states;
     ``False`` reuses the first evaluation states, as the authors' tables did."""
+    states_per_fault: bool = False
+    """Each fault draws its own evaluation, buffer and forecast initial states (from
+    its index), so that a rate over faults is also one over states: the forecast
+    intervals' coverage is then a frequency. ``False``: every fault meets the same
+    states (paired across faults, as the authors' tables had them). Needs the
+    ``jax`` initial-state stream (not the ``paper`` preset's ``RandomState``)."""
     source_budget_scale: float = 1.0
     """``ppo``: fraction of the system's PPO budget for training ``pi_s`` (1: the
     authors' full budget)."""
@@ -203,6 +216,15 @@ class SweepConfig:
         if not isinstance(self.gate_predictive, bool):
             raise ValueError(
                 f"gate_predictive must be True or False, got {self.gate_predictive!r}"
+            )
+        if not isinstance(self.states_per_fault, bool):
+            raise ValueError(
+                f"states_per_fault must be True or False, got {self.states_per_fault!r}"
+            )
+        if self.states_per_fault and env.initial_state_source != "jax":
+            raise ValueError(
+                f"states_per_fault needs the 'jax' initial-state stream; the "
+                f"{self.preset!r} preset draws from {env.initial_state_source!r}"
             )
         if not isinstance(self.gate_full_rank, bool):
             raise ValueError(

@@ -32,6 +32,7 @@ from jaxtransfer import _io, tasks
 from jaxtransfer import faults as fault_families
 from jaxtransfer.env import Env
 from jaxtransfer.experiments import faults_csv, progress
+from jaxtransfer.experiments.adaptation import fault_states
 from jaxtransfer.experiments.base import controller
 from jaxtransfer.experiments.config import SweepConfig
 from jaxtransfer.experiments.summary import summarise
@@ -46,7 +47,12 @@ def chunk_evaluator(env: Env, config: SweepConfig) -> Callable:
     positions in the sweep. With ``config.devices > 1``, a ``shard_map`` of it over
     that many local devices: each runs its slice of the chunk, nothing is exchanged."""
     experiment = controller(config.controller)
-    fields = ("buffer_episodes", "source_episodes", "held_out_buffer")
+    fields = (
+        "buffer_episodes",
+        "source_episodes",
+        "held_out_buffer",
+        "states_per_fault",
+    )
     key = (
         config.controller,
         env,
@@ -55,7 +61,7 @@ def chunk_evaluator(env: Env, config: SweepConfig) -> Callable:
     )
     if key not in _COMPILED:
         per_fault = lambda context, fault, index: experiment.per_fault(  # noqa: E731
-            env, config, context, fault, index
+            env, config, fault_states(env, config, context, index), fault, index
         )
         batched = jax.vmap(per_fault, in_axes=(None, 0, 0))
         if config.devices > 1:
