@@ -2,6 +2,8 @@
 
 import importlib.util
 import os
+import sys
+from pathlib import Path
 
 os.environ.setdefault(
     "OPENBLAS_NUM_THREADS", "1"
@@ -37,3 +39,15 @@ def refused(capsys):
         return capsys.readouterr().err.strip().splitlines()[-1]
 
     return run
+
+
+@pytest.fixture(scope="module")
+def benchmark_script():
+    """``benchmark_script(name)``: the module ``benchmarks/<name>.py`` (the benchmarks
+    are scripts beside their ``_common``, not a package)."""
+    folder = str(Path(__file__).resolve().parent / "benchmarks")
+    sys.path.insert(0, folder)
+    try:
+        yield importlib.import_module
+    finally:
+        sys.path.remove(folder)

@@ -6,23 +6,16 @@ read "not measured" instead of failing, and loaded figures are marked.
 """
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+RESULTS = Path(__file__).resolve().parents[1] / "results"
 
 
 @pytest.fixture(scope="module")
-def summarize():
-    sys.path.insert(0, str(BENCHMARKS))
-    try:
-        import summarize
-
-        yield summarize
-    finally:
-        sys.path.remove(str(BENCHMARKS))
+def summarize(benchmark_script):
+    return benchmark_script("summarize")
 
 
 def target_rows(text: str) -> dict[int, str]:
@@ -52,7 +45,7 @@ def test_an_older_json_is_not_measured_and_named(summarize, tmp_path):
 
 
 def test_the_committed_results_render(summarize):
-    text = summarize.render(BENCHMARKS.parent / "results" / "benchmarks")
+    text = summarize.render(RESULTS / "benchmarks")
     assert sorted(target_rows(text)) == list(range(1, 11))
 
 

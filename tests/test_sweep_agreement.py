@@ -5,24 +5,15 @@ count it reports could be wrong.
 """
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-
 
 @pytest.fixture(scope="module")
-def agreement():
-    sys.path.insert(0, str(BENCHMARKS))
-    try:
-        import sweep_agreement
-
-        yield sweep_agreement
-    finally:
-        sys.path.remove(str(BENCHMARKS))
+def agreement(benchmark_script):
+    return benchmark_script("sweep_agreement")
 
 
 def write_sweep(folder: Path, arrays: dict, harmful_rate: float) -> Path:
