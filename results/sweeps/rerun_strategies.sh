@@ -138,3 +138,21 @@ sweep --system $TWO --controller ppo --faults 1024 --buffer-episodes 1 \
 sweep --system $TWO --controller mpc --faults 1024 --buffer-episodes 1 \
     --family rotation_scale_random --chunk-size 128 $CLEAN \
     --out $S/safe_adaptation_mpc/rotation_scale_random
+
+# 6. Each fault with its own evaluation, buffer and forecast states
+# (--states-per-fault), so that coverage over faults is a frequency: seed-1 tuning
+# sweeps, their gate, and the seed-0 evaluation under it.
+PER_FAULT=(--buffer-episodes 1 --states-per-fault true)
+sweep --system $ALL "${LQR[@]}" "${PER_FAULT[@]}" --family diagonal \
+    --out $S/gate_tuning_per_fault/diagonal_buffer1
+sweep --system $TWO "${LQR[@]}" "${PER_FAULT[@]}" --family rotation_scale_random \
+    --out $S/gate_tuning_per_fault/rotation_scale_random_buffer1
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate $S/gate_tuning_per_fault
+PER_FAULT_GATE=$(gate $S/gate_tuning_per_fault/tuning.json)
+# shellcheck disable=SC2086
+sweep --system $ALL "${EVAL[@]}" --states-per-fault true --family diagonal \
+    $PER_FAULT_GATE --out $S/safe_adaptation_per_fault/diagonal
+# shellcheck disable=SC2086
+sweep --system $TWO "${EVAL[@]}" --states-per-fault true \
+    --family rotation_scale_random $PER_FAULT_GATE \
+    --out $S/safe_adaptation_per_fault/rotation_scale_random
