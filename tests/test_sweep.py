@@ -186,10 +186,7 @@ def test_unstable_and_uncontrollable_faults_give_finite_flagged_results(tmp_path
         (["--gate-full-rank", "maybe"], "expected true or false, got 'maybe'"),
         (["--fit-rcond", "1"], "fit_rcond must be in (0, 1) or 'gcv', got 1.0"),
         (["--fit-rcond", "auto"], "fit_rcond must be in (0, 1) or 'gcv', got 'auto'"),
-        (
-            ["--preset", "paper", "--states-per-fault", "true"],
-            "states_per_fault needs the 'jax' initial-state stream",
-        ),
+        (["--states-per-fault", "yes"], "expected true or false, got 'yes'"),
     ],
 )
 def test_sweep_rejects_bad_options(args, message, tmp_path, refused):

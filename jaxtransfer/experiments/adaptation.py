@@ -60,8 +60,10 @@ come from ``fold_in(fold_in(fold_in(key(seed), FAULT_STATES_STREAM), i), j)``, `
 
 def fault_states(env: Env, config, context: dict, index: jax.Array) -> dict:
     """``context`` with fault ``index``'s own ``x0s: (E, n)``, ``x0s_buffer`` and
-    ``x0s_forecast`` (the shapes of the shared ones) where ``config.states_per_fault``
-    (else ``context``). The source model stays the one fitted on ``P_s`` once."""
+    ``x0s_forecast`` (the shapes of the shared ones; drawn by
+    :func:`~jaxtransfer.env.sample_initial_states`, whatever the preset's stream)
+    where ``config.states_per_fault`` (else ``context``). The source model stays the
+    one fitted on ``P_s`` once."""
     if not config.states_per_fault:
         return context
     key = jax.random.fold_in(jax.random.key(config.seed), FAULT_STATES_STREAM)

@@ -81,8 +81,9 @@ class SweepConfig:
     """Each fault draws its own evaluation, buffer and forecast initial states (from
     its index), so that a rate over faults is also one over states: the forecast
     intervals' coverage is then a frequency. ``False``: every fault meets the same
-    states (paired across faults, as the authors' tables had them). Needs the
-    ``jax`` initial-state stream (not the ``paper`` preset's ``RandomState``)."""
+    states (paired across faults, as the authors' tables had them). The own states
+    are ``jax.random`` draws from the preset's initial-state distribution, also where
+    its shared ones come from ``RandomState`` (the ``paper`` preset)."""
     source_budget_scale: float = 1.0
     """``ppo``: fraction of the system's PPO budget for training ``pi_s`` (1: the
     authors' full budget)."""
@@ -220,11 +221,6 @@ class SweepConfig:
         if not isinstance(self.states_per_fault, bool):
             raise ValueError(
                 f"states_per_fault must be True or False, got {self.states_per_fault!r}"
-            )
-        if self.states_per_fault and env.initial_state_source != "jax":
-            raise ValueError(
-                f"states_per_fault needs the 'jax' initial-state stream; the "
-                f"{self.preset!r} preset draws from {env.initial_state_source!r}"
             )
         if not isinstance(self.gate_full_rank, bool):
             raise ValueError(
