@@ -11,7 +11,8 @@
 # took 27 min and step 4 10 min at commit 9412ada, sharing the cores with the tests);
 # step 5 more: 10 min for the spacecraft's strategies (whose chunk program can hang
 # on XLA:CPU, docs/safety.md: kill it and rerun to resume), 2 h for PPO's and
-# 80 min for MPC's (1024 faults a cell there).
+# 80 min for MPC's (1024 faults a cell there). Steps 6 and 7 (each fault with its own
+# states; the paper preset) take about 20 min and 15 min.
 # `DRY=echo bash results/sweeps/rerun_strategies.sh` prints the commands instead. Not covered: the LQR pairs of rotation_scale_random,
 # whose folder also holds MPC sweeps (rerun them as its README says). `--system all`
 # in the older READMEs meant these four systems; it now includes the spacecraft.
@@ -156,3 +157,20 @@ sweep --system $ALL "${EVAL[@]}" --states-per-fault true --family diagonal \
 sweep --system $TWO "${EVAL[@]}" --states-per-fault true \
     --family rotation_scale_random $PER_FAULT_GATE \
     --out $S/safe_adaptation_per_fault/rotation_scale_random
+
+# 7. The paper preset (the authors' integrator and gains), each fault with its own
+# states: seed-1 tuning, its gate, and the seed-0 evaluation.
+PAPER=(--preset paper "${PER_FAULT[@]}")
+sweep --system $ALL "${LQR[@]}" "${PAPER[@]}" --family diagonal \
+    --out $S/gate_tuning_paper/diagonal_buffer1
+sweep --system $TWO "${LQR[@]}" "${PAPER[@]}" --family rotation_scale_random \
+    --out $S/gate_tuning_paper/rotation_scale_random_buffer1
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate $S/gate_tuning_paper
+PAPER_GATE=$(gate $S/gate_tuning_paper/tuning.json)
+# shellcheck disable=SC2086
+sweep --system $ALL "${EVAL[@]}" --preset paper --states-per-fault true \
+    --family diagonal $PAPER_GATE --out $S/safe_adaptation_paper/diagonal
+# shellcheck disable=SC2086
+sweep --system $TWO "${EVAL[@]}" --preset paper --states-per-fault true \
+    --family rotation_scale_random $PAPER_GATE \
+    --out $S/safe_adaptation_paper/rotation_scale_random
