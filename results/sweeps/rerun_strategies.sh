@@ -141,36 +141,25 @@ sweep --system $TWO --controller mpc --faults 1024 --buffer-episodes 1 \
     --out $S/safe_adaptation_mpc/rotation_scale_random
 
 # 6. Each fault with its own evaluation, buffer and forecast states
-# (--states-per-fault), so that coverage over faults is a frequency: seed-1 tuning
-# sweeps, their gate, and the seed-0 evaluation under it.
-PER_FAULT=(--buffer-episodes 1 --states-per-fault true)
-sweep --system $ALL "${LQR[@]}" "${PER_FAULT[@]}" --family diagonal \
-    --out $S/gate_tuning_per_fault/diagonal_buffer1
-sweep --system $TWO "${LQR[@]}" "${PER_FAULT[@]}" --family rotation_scale_random \
-    --out $S/gate_tuning_per_fault/rotation_scale_random_buffer1
-$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate $S/gate_tuning_per_fault
-PER_FAULT_GATE=$(gate $S/gate_tuning_per_fault/tuning.json)
-# shellcheck disable=SC2086
-sweep --system $ALL "${EVAL[@]}" --states-per-fault true --family diagonal \
-    $PER_FAULT_GATE --out $S/safe_adaptation_per_fault/diagonal
-# shellcheck disable=SC2086
-sweep --system $TWO "${EVAL[@]}" --states-per-fault true \
-    --family rotation_scale_random $PER_FAULT_GATE \
-    --out $S/safe_adaptation_per_fault/rotation_scale_random
-
-# 7. The paper preset (the authors' integrator and gains), each fault with its own
-# states: seed-1 tuning, its gate, and the seed-0 evaluation.
-PAPER=(--preset paper "${PER_FAULT[@]}")
-sweep --system $ALL "${LQR[@]}" "${PAPER[@]}" --family diagonal \
-    --out $S/gate_tuning_paper/diagonal_buffer1
-sweep --system $TWO "${LQR[@]}" "${PAPER[@]}" --family rotation_scale_random \
-    --out $S/gate_tuning_paper/rotation_scale_random_buffer1
-$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate $S/gate_tuning_paper
-PAPER_GATE=$(gate $S/gate_tuning_paper/tuning.json)
-# shellcheck disable=SC2086
-sweep --system $ALL "${EVAL[@]}" --preset paper --states-per-fault true \
-    --family diagonal $PAPER_GATE --out $S/safe_adaptation_paper/diagonal
-# shellcheck disable=SC2086
-sweep --system $TWO "${EVAL[@]}" --preset paper --states-per-fault true \
-    --family rotation_scale_random $PAPER_GATE \
-    --out $S/safe_adaptation_paper/rotation_scale_random
+# (--states-per-fault), so that coverage over faults is a frequency; 7. the same on
+# the paper preset (the authors' integrator and gains). Each: seed-1 tuning sweeps
+# (a buffer of 1 episode), their gate, and the seed-0 evaluation under it.
+tuned_cells() {  # tuned_cells TUNING_FOLDER EVALUATION_FOLDER SETTINGS...
+    local tuning=$1 evaluation=$2 tuned
+    shift 2
+    sweep --system $ALL "${LQR[@]}" --buffer-episodes 1 "$@" --family diagonal \
+        --out "$tuning/diagonal_buffer1"
+    sweep --system $TWO "${LQR[@]}" --buffer-episodes 1 "$@" \
+        --family rotation_scale_random --out "$tuning/rotation_scale_random_buffer1"
+    $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate "$tuning"
+    tuned=$(gate "$tuning/tuning.json")
+    # shellcheck disable=SC2086  # $tuned is a list of options
+    sweep --system $ALL "${EVAL[@]}" "$@" --family diagonal $tuned \
+        --out "$evaluation/diagonal"
+    # shellcheck disable=SC2086
+    sweep --system $TWO "${EVAL[@]}" "$@" --family rotation_scale_random $tuned \
+        --out "$evaluation/rotation_scale_random"
+}
+tuned_cells $S/gate_tuning_per_fault $S/safe_adaptation_per_fault --states-per-fault true
+tuned_cells $S/gate_tuning_paper $S/safe_adaptation_paper --preset paper \
+    --states-per-fault true
