@@ -186,7 +186,7 @@ def test_unstable_and_uncontrollable_faults_give_finite_flagged_results(tmp_path
         (["--gate-full-rank", "maybe"], "expected true or false, got 'maybe'"),
         (["--fit-rcond", "1"], "fit_rcond must be in (0, 1) or 'gcv', got 1.0"),
         (["--fit-rcond", "auto"], "fit_rcond must be in (0, 1) or 'gcv', got 'auto'"),
-        (["--states-per-fault", "yes"], "expected true or false, got 'yes'"),
+        (["--states-per-fault", "often"], "expected true or false, got 'often'"),
     ],
 )
 def test_sweep_rejects_bad_options(args, message, tmp_path, refused):
