@@ -242,7 +242,8 @@ def test_sweep_killed_after_one_pair_resumes_in_its_folder(tmp_path, monkeypatch
 def test_states_per_fault_are_each_faults_own_under_any_chunking(tmp_path):
     """With ``states_per_fault`` fault ``i``'s evaluation episodes start from states
     drawn from its index: not the shared ones, different per fault, and the same
-    whatever chunk the fault falls in."""
+    whatever chunk the fault falls in; a second seed in the same process draws its
+    own (the compiled chunk program is keyed on the seed)."""
     from jaxtransfer.control import linear_feedback
     from jaxtransfer.experiments import lqr
     from jaxtransfer.experiments.adaptation import fault_states
@@ -265,6 +266,16 @@ def test_states_per_fault_are_each_faults_own_under_any_chunking(tmp_path):
     fault = faults.Fault(F_A=arrays["F_A"][4], F_B=arrays["F_B"][4])
     own = episode_returns(env, linear_feedback, context["K_s"], fault, states[0])
     np.testing.assert_allclose(arrays["returns_source"][4], own, rtol=1e-5)
+
+    seed_1 = _config(faults=6, chunk_size=3, states_per_fault=True, seed=1)
+    run_sweep(seed_1, tmp_path / "seed_1", progress_fn=None)
+    arrays = _arrays(tmp_path / "seed_1")
+    context = lqr.context(env, seed_1, None)
+    states = fault_states(env, seed_1, context, 4)["x0s"]
+    fault = faults.Fault(F_A=arrays["F_A"][4], F_B=arrays["F_B"][4])
+    own = episode_returns(env, linear_feedback, context["K_s"], fault, states)
+    # atol: float32 round-off of an episode that returns -0.2 (the others: -30 to -800)
+    np.testing.assert_allclose(arrays["returns_source"][4], own, rtol=1e-5, atol=1e-3)
 
 
 def test_two_host_devices_give_the_same_arrays(tmp_path):

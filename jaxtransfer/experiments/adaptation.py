@@ -66,14 +66,11 @@ def fault_states(env: Env, config, context: dict, index: jax.Array) -> dict:
     one fitted on ``P_s`` once."""
     if not config.states_per_fault:
         return context
-    key = jax.random.fold_in(jax.random.key(config.seed), FAULT_STATES_STREAM)
-    key = jax.random.fold_in(key, index)
     names = ("x0s", "x0s_buffer", "x0s_forecast")
+    keys = episode_keys(config.seed, FAULT_STATES_STREAM, len(names), index)
     own = {
-        name: sample_initial_states(
-            env, jax.random.fold_in(key, j), context[name].shape[:1]
-        )
-        for j, name in enumerate(names)
+        name: sample_initial_states(env, key, context[name].shape[:1])
+        for key, name in zip(keys, names)
     }
     if not config.held_out_buffer:  # the buffer reuses the first evaluation states
         own["x0s_buffer"] = own["x0s"][: context["x0s_buffer"].shape[0]]

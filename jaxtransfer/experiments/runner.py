@@ -39,26 +39,19 @@ from jaxtransfer.experiments.summary import summarise
 from jaxtransfer.faults import Fault
 
 _COMPILED: dict[tuple, Callable] = {}
+NOT_TRACED = ("family", "faults", "chunk_size")
+"""The :class:`SweepConfig` fields that ``per_fault`` never reads (the faults arrive as
+arguments, and a chunk's shape retraces by itself): every other field, the seed
+included, is in the key of the compiled evaluator."""
 
 
 def chunk_evaluator(env: Env, config: SweepConfig) -> Callable:
     """``jit(vmap(per_fault))`` over ``(faults, indices)`` for ``config``'s
-    controller, compiled once per setting; ``indices: (N,)`` int32 are the faults'
-    positions in the sweep. With ``config.devices > 1``, a ``shard_map`` of it over
+    controller, compiled once per setting of the fields but :data:`NOT_TRACED`;
+    ``indices: (N,)`` int32 are the faults' positions in the sweep. With ``config.devices > 1``, a ``shard_map`` of it over
     that many local devices: each runs its slice of the chunk, nothing is exchanged."""
     experiment = controller(config.controller)
-    fields = (
-        "buffer_episodes",
-        "source_episodes",
-        "held_out_buffer",
-        "states_per_fault",
-    )
-    key = (
-        config.controller,
-        env,
-        config.devices,
-        *(getattr(config, f) for f in (*fields, *experiment.options)),
-    )
+    key = (env, *(v for k, v in vars(config).items() if k not in NOT_TRACED))
     if key not in _COMPILED:
         per_fault = lambda context, fault, index: experiment.per_fault(  # noqa: E731
             env, config, fault_states(env, config, context, index), fault, index
