@@ -137,7 +137,8 @@ def evaluate(
     transformed = make_transformed_policy(policy)
     identified = adaptation.identified
     gate = gate_settings(env, config)
-    estimate, _ = structured_estimate(env, adaptation.buffer, rcond=gate.rcond)
+    fit = structured_estimate(env, adaptation.buffer, rcond=gate.rcond)
+    estimate = fit[0]
     if adaptation.B_t_hat.shape[1] == 1:
         executed = Candidate(make_executed_policy(policy, limit), (params, identified))
     else:
@@ -185,6 +186,7 @@ def evaluate(
         Candidate(policy, params, realised["source"]),
         candidates,
         adaptation.buffer,
+        fit,
         key,
         gate,
         noise,

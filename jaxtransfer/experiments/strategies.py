@@ -98,9 +98,11 @@ def make_allocation_policy(source_policy: AnyPolicy, limit: float) -> AnyPolicy:
 def make_nonlinear_policy(env: Env, source_policy: AnyPolicy) -> AnyPolicy:
     """``u = (F_B g(x))^+ ((I - F_A) f(x) + g(x) u_s)`` with params ``(source_params,
     Fault)``; the pseudo-inverse of the ``(n, m)`` matrix ``F_B g(x)`` by its Gram
-    matrix (zero where ``F_B g(x)`` vanishes), solved by an unrolled Cholesky for
-    several inputs: with a LAPACK solve inside the rollouts' loops, the spacecraft's
-    chunk program hung on XLA:CPU (docs/safety.md)."""
+    matrix (zero where ``F_B g(x)`` vanishes), solved in closed form: a division for
+    one input, an unrolled Cholesky for several. No LAPACK call sits inside the
+    rollouts' loops: there each is a batched custom call per step (one input: 2.7x
+    the strategy's run time on the cart-pole), and with several inputs the
+    spacecraft's chunk program hung on XLA:CPU (docs/safety.md)."""
     system, params = env.system, env.system.nominal_params
 
     def reallocate(fault: Fault, x, u_s):
@@ -114,8 +116,8 @@ def make_nonlinear_policy(env: Env, source_policy: AnyPolicy) -> AnyPolicy:
         scale = jnp.trace(gram)
         gram = gram + (1e-7 * scale + 1e-30) * jnp.eye(gram.shape[0], dtype=x.dtype)
         rhs = G.T @ want
-        if gram.shape[0] == 1:  # kept as it was, so single-input results stay bitwise
-            u = jnp.linalg.solve(gram, rhs)
+        if gram.shape[0] == 1:
+            u = rhs / gram[0]
         else:
             factor = cholesky_factor(entries(gram))
             u = jnp.stack(cholesky_solve(factor, list(rhs)))
@@ -370,6 +372,7 @@ def run_strategies(
     source: Candidate,
     candidates: dict[str, Candidate],
     buffer: Trajectory,
+    estimate: tuple,
     key: jax.Array,
     gate: GateSettings,
     noise: tuple[jax.Array, jax.Array] | None = None,
@@ -378,7 +381,9 @@ def run_strategies(
 ) -> dict[str, jax.Array]:
     """Evaluate, forecast and gate the ``candidates`` on one fault (``vmap`` it).
 
-    ``key`` draws the bootstrap; ``noise``, under a noisy preset, is ``(keys: (E,),
+    ``estimate``: ``structured_estimate(env, buffer, rcond=gate.rcond)``, the main fit
+    (the one ``nonlinear`` and ``refined`` were built on); ``key`` draws the bootstrap
+    of its refits; ``noise``, under a noisy preset, is ``(keys: (E,),
     keys: (K,))``: the noise of the evaluation episodes (those the experiment's own
     policies met) and of the forecasts. ``clip``: whether the plant clips actions to
     its limit, in the evaluations and the forecasts alike.
@@ -407,7 +412,7 @@ def run_strategies(
         returns, hit = jax.vmap(run)(x0s, eval_keys)
         return returns, hit.any()
 
-    estimate, fit = structured_estimate(env, buffer, rcond=gate.rcond)
+    estimate, fit = estimate
     weights = bootstrap_weights(key, buffer.valid, gate.bootstrap)
     refits, _ = jax.vmap(
         lambda w: structured_estimate(env, buffer, w, rcond=gate.rcond)

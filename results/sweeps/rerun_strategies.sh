@@ -163,3 +163,7 @@ tuned_cells() {  # tuned_cells TUNING_FOLDER EVALUATION_FOLDER SETTINGS...
 tuned_cells $S/gate_tuning_per_fault $S/safe_adaptation_per_fault --states-per-fault true
 tuned_cells $S/gate_tuning_paper $S/safe_adaptation_paper --preset paper \
     --states-per-fault true
+# 8. The forecast's cost: section 6 with 5 forecast states a candidate instead of 20
+# (the forecasts are most of the strategies' cost), tuned again.
+tuned_cells $S/gate_tuning_forecast5 $S/safe_adaptation_forecast5 \
+    --states-per-fault true --forecast-episodes 5
