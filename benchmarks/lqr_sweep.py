@@ -29,7 +29,9 @@ fit of ``P_t``, the estimated fault, both transforms, two CARE designs, 5 polici
 - ``memory``: peak RSS of the cart-pole command (the largest per-fault buffers) vs
   ``--memory-chunks``, in MiB per 1000 faults of a chunk.
 - ``strategies``: issue 12's cost, the command with ``--strategy all`` (the default)
-  against ``--strategy none``, cold and cached, in fresh processes.
+  against ``--strategy none``, cold and cached, in fresh processes, both with the
+  sweep flags ``--strategy-flags`` (run_all.sh also measures the cheaper forecast of
+  five states into ``lqr_sweep_strategies_forecast5.json``).
 
 ``--skip`` leaves sections out, ``--systems`` systems (the devices run takes the spring
 and the memory run the cart-pole where they are listed, else the first and the last
@@ -437,9 +439,11 @@ def workers(args, tmp: Path, env: dict) -> dict:
 
 def strategies(args, tmp: Path, env: dict) -> dict:
     """Issue 12's cost target: the sweep with every strategy (``--strategy all``, the
-    default) against the plain one, cold (each from its own empty cache) and cached
-    (a second process on that cache); the ratios are all / none."""
+    default) against the plain one, both with ``--strategy-flags``, cold (each from
+    its own empty cache) and cached (a second process on that cache); the ratios are
+    all / none."""
     result = {}
+    flags = args.strategy_flags.split()
     for strategy in ("none", "all"):
         cache = {"JAXTRANSFER_CACHE_DIR": str(tmp / f"strategy_cache_{strategy}")}
         for label in ("cold", "cached"):
@@ -447,6 +451,7 @@ def strategies(args, tmp: Path, env: dict) -> dict:
                 tmp / f"strategy_{strategy}_{label}",
                 args.faults,
                 args.systems,
+                *flags,
                 strategy=strategy,
             )
             result[f"{strategy}_{label}"] = run_process(command, env | cache)
@@ -456,8 +461,8 @@ def strategies(args, tmp: Path, env: dict) -> dict:
     }
     result["command"] = (
         f"jaxtransfer sweep --system {','.join(args.systems)} --controller lqr "
-        f"--faults {args.faults} --strategy none|all"
-    )
+        f"--faults {args.faults} --strategy none|all {args.strategy_flags}"
+    ).rstrip()
     return result
 
 
@@ -567,6 +572,12 @@ def main():
     )
     parser.add_argument(
         "--memory-chunks", type=int, nargs="+", default=[256, 512, 1024, 2048]
+    )
+    parser.add_argument(
+        "--strategy-flags",
+        default="",
+        help="sweep flags of both runs of the strategies section, e.g. "
+        "'--buffer-episodes 1 --forecast-episodes 5'",
     )
     parser.add_argument(
         "--skip",

@@ -26,6 +26,11 @@ $PY benchmarks/numpy_sweep.py --system spring_mass --family rotation_scale_rando
 $PY benchmarks/lqr_sweep.py --faults 4096 --skip workers --out $OUT/lqr_sweep.json
 $PY benchmarks/lqr_sweep.py --faults 4096 \
     --skip library,stages,devices,scaling,memory,strategies --out $OUT/lqr_sweep_workers.json
+# Issue 12's cost with the forecast of five states (docs/safety.md, "The forecast's
+# cost"), as results/sweeps/rerun_strategies.sh section 8 runs it.
+$PY benchmarks/lqr_sweep.py --faults 4096 --skip library,stages,workers,devices,scaling,memory \
+    --strategy-flags "--buffer-episodes 1 --states-per-fault true --forecast-episodes 5" \
+    --out $OUT/lqr_sweep_strategies_forecast5.json
 # What bounds targets 2-3: context, tracing and XLA compile of one chunk, per system.
 $PY benchmarks/compile_profile.py --faults 256 --out $OUT/compile_profile.json
 # Target 5, and MPC against the per-fault finite-difference loop.

@@ -799,16 +799,30 @@ def lqr_section(lqr: dict) -> list[str]:
             "",
         ]
     if "strategies" in lqr:
-        st = lqr["strategies"]
-        lines += [
-            f"Safe-adaptation strategies, issue 12's cost (`{st['command']}`; target: "
-            f"all <= 2x none): cold {seconds(st['none_cold'])} none vs "
-            f"{seconds(st['all_cold'])} all ({st['ratio']['cold']}x); cached "
-            f"{seconds(st['none_cached'])} vs {seconds(st['all_cached'])} "
-            f"({st['ratio']['cached']}x).",
-            "",
-        ]
+        lines += [_strategies_line(lqr["strategies"]), ""]
     return lines
+
+
+def _strategies_line(st: dict) -> str:
+    return (
+        f"Safe-adaptation strategies, issue 12's cost (`{st['command']}`; target: "
+        f"all <= 2x none): cold {seconds(st['none_cold'])} none vs "
+        f"{seconds(st['all_cold'])} all ({st['ratio']['cold']}x); cached "
+        f"{seconds(st['none_cached'])} vs {seconds(st['all_cached'])} "
+        f"({st['ratio']['cached']}x)."
+    )
+
+
+def strategies_section(result: dict) -> list[str]:
+    return [
+        "## The strategies' cost with five forecast states (`lqr_sweep.py`, strategies "
+        "section alone)",
+        "",
+        provenance(result),
+        "",
+        _strategies_line(result["strategies"]),
+        "",
+    ]
 
 
 def numpy_sweep_section(result: dict) -> list[str]:
@@ -940,6 +954,7 @@ SECTIONS = (
     ("soa_rollout", soa_section),
     ("lqr_sweep", lqr_section),
     ("lqr_sweep_workers", workers_section),
+    ("lqr_sweep_strategies_forecast5", strategies_section),
     ("compile_profile", compile_section),
     ("numpy_sweep", numpy_sweep_section),
     ("mpc_numpy", mpc_numpy_section),

@@ -241,13 +241,21 @@ def fit_fault_core(
         Phi = jnp.concatenate([f_reg, gu_reg], -1).astype(jnp.float64) * w
         nominal = (f_reg + gu_reg).astype(jnp.float64)
         Y = (y.astype(jnp.float64) - nominal) * w  # the deviation's target
-        U, s, Vt = jnp.linalg.svd(Phi, full_matrices=False)
+        # The SVD Phi = U diag(s) V^T from the Gram matrix's eigenvectors: (2n, 2n)
+        # eigenproblems are 3-10x cheaper than the SVD of the (E T, 2n) regressors,
+        # and in float64 they resolve s down to 1e-8 s[0], below the float32 data's
+        # own precision (the cut is at RCOND = 1e-6).
+        eigenvalues, V = jnp.linalg.eigh(Phi.T @ Phi)
+        s = jnp.sqrt(jnp.maximum(eigenvalues[::-1], 0.0))
+        V = V[:, ::-1]
+        positive = s > 0
+        s_inv = jnp.where(positive, 1.0 / jnp.where(positive, s, 1.0), 0.0)
+        projections = s_inv[:, None] * (V.T @ (Phi.T @ Y))  # U^T Y
         if rcond == GCV:
-            keep = gcv_keep(s, U.T @ Y, jnp.sum(Y**2), jnp.sum(w**2))
+            keep = gcv_keep(s, projections, jnp.sum(Y**2), jnp.sum(w**2))
         else:
             keep = s > rcond * s[0]
-        s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
-        delta = Vt.T @ (s_inv[:, None] * (U.T @ Y))  # (2n, n): Y ~ Phi delta
+        delta = V @ (jnp.where(keep, s_inv, 0.0)[:, None] * projections)  # (2n, n)
         eye = jnp.eye(n, dtype=jnp.float64)
         fault = Fault(
             F_A=(eye + delta[:n].T).astype(dtype), F_B=(eye + delta[n:].T).astype(dtype)

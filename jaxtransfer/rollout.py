@@ -66,9 +66,11 @@ def as_stateful(policy: AnyPolicy) -> StatefulPolicy:
 
 def map_action(source_policy: AnyPolicy, fn: Callable) -> AnyPolicy:
     """The policy ``u = fn(extra, x, u_s)`` on top of ``u_s`` of ``source_policy``,
-    with params ``(source_params, extra)``. A plain source gives a plain policy; a
-    :class:`StatefulPolicy` (MPC) one with the same carry and period, ``fn`` applied
-    to each step's ``x``."""
+    with params ``(source_params, extra)``. A plain source gives a plain policy, marked
+    :func:`batch_last` where the source is (so ``fn`` must be elementwise in ``x`` and
+    ``extra`` too, as every ``fn`` of the library is: closed forms and unrolled
+    solves); a :class:`StatefulPolicy` (MPC) one with the same carry and period,
+    ``fn`` applied to each step's ``x``."""
     if isinstance(source_policy, StatefulPolicy):
 
         def act(policy_params, carry, state):
@@ -88,6 +90,8 @@ def map_action(source_policy: AnyPolicy, fn: Callable) -> AnyPolicy:
         source_params, extra = policy_params
         return fn(extra, x, source_policy(source_params, x))
 
+    if getattr(source_policy, "batch_last", False):
+        batch_last(policy)
     return policy
 
 

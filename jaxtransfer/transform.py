@@ -18,7 +18,7 @@ from flax import struct
 
 from jaxtransfer import _checks, _linalg
 from jaxtransfer._linalg import broadcast_batch, matmul, matvec, matvec_columns
-from jaxtransfer.rollout import AnyPolicy, batch_last, map_action
+from jaxtransfer.rollout import AnyPolicy, map_action
 
 
 @struct.dataclass
@@ -112,10 +112,7 @@ def make_transformed_policy(source_policy: AnyPolicy) -> AnyPolicy:
     and period, the transform applied to each step's state ``x``. A batch of
     transforms (one per fault) is one ``vmap`` of the same function.
     """
-    policy = map_action(source_policy, apply)
-    if getattr(source_policy, "batch_last", False):  # elementwise stays elementwise
-        batch_last(policy)
-    return policy
+    return map_action(source_policy, apply)
 
 
 def mismatch_operator(A_s, B_s, A_t, B_t) -> jax.Array:

@@ -178,6 +178,55 @@ def test_structured_fit_recovers_the_fault(name, preset):
     assert int(info.rank) == structural_rank(env.system, params)
 
 
+@pytest.mark.parametrize("name", ["pendulum", "cartpole"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_structured_fit_is_numpys_truncated_least_squares(name, seed):
+    """The fit (from the regressors' Gram matrix) against NumPy's SVD least squares
+    of the same regressors in float64, at the same cut-off: the same minimum-norm
+    deviation, rank and residual, also with bootstrap weights (zeros among them) and
+    the regressors' structural zeros (rank-deficient)."""
+    from jaxtransfer.faults import Fault
+    from jaxtransfer.identify import RCOND, fit_fault_core
+
+    env = make(name, "clean")
+    system, params, n = env.system, env.system.nominal_params, env.system.state_dim
+    rng = np.random.default_rng(seed)
+    fault = Fault(
+        F_A=jnp.asarray(np.eye(n) + 0.2 * rng.normal(size=(n, n)), jnp.float32),
+        F_B=jnp.asarray(np.eye(n) + 0.3 * rng.normal(size=(n, n)), jnp.float32),
+    )
+    runs = _open_loop_episodes(env, fault, seed, episodes=2)
+    weights = rng.poisson(1.0, runs.valid.shape).astype(np.float32)
+    estimate, info = fit_fault_core(
+        system, params, runs.x, runs.u, runs.x_next, runs.valid, env.dt,
+        env.integrator, env.state_bound, jnp.asarray(weights),
+    )  # fmt: skip
+
+    x, x_next = (
+        np.asarray(a, np.float64).reshape(-1, n) for a in (runs.x, runs.x_next)
+    )
+    u = np.asarray(runs.u, np.float64).reshape(x.shape[0], -1)
+    mid = jnp.asarray(0.5 * (x + x_next), jnp.float32)
+    f = np.asarray(jax.vmap(lambda z: system.drift(params, z))(mid), np.float64)
+    g = np.asarray(jax.vmap(lambda z: system.input_field(params, z))(mid), np.float64)
+    gu = np.einsum("tij,tj->ti", g, u)
+    smooth = np.all(np.abs(x_next - x) < np.pi, -1) & np.all(
+        np.abs(x_next) < env.state_bound, -1
+    )
+    w = np.sqrt(weights.reshape(-1) * (np.asarray(runs.valid).reshape(-1) & smooth))
+    Phi = np.concatenate([f, gu], -1) * w[:, None]
+    y = np.asarray((runs.x_next - runs.x) / env.dt, np.float64).reshape(-1, n)  # f32
+    Y = (y - f - gu) * w[:, None]
+    delta, _, rank, _ = np.linalg.lstsq(Phi, Y, rcond=RCOND)
+    assert int(info.rank) == rank < 2 * n
+    np.testing.assert_allclose(estimate.F_A, np.eye(n) + delta[:n].T, atol=2e-5)
+    np.testing.assert_allclose(estimate.F_B, np.eye(n) + delta[n:].T, atol=2e-5)
+    residual = np.sqrt(np.sum((Y - Phi @ delta) ** 2) / (w.sum() * n))
+    # The residual is float32 data's: the targets' rounding, 1e-7 of their size.
+    scale = np.sqrt(np.mean(y**2))
+    np.testing.assert_allclose(info.residual, residual, rtol=1e-4, atol=1e-6 * scale)
+
+
 @pytest.mark.parametrize(
     "name, expected",
     [

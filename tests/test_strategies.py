@@ -13,6 +13,7 @@ from jaxtransfer import metrics
 from jaxtransfer.control import linear_feedback
 from jaxtransfer.experiments import strategies
 from jaxtransfer.faults import Fault
+from jaxtransfer.rollout import episode_return
 from jaxtransfer.systems.base import vector_field
 from jaxtransfer.transform import Transform
 
@@ -65,6 +66,44 @@ def test_the_nonlinear_transform_with_several_inputs_is_the_pseudo_inverse():
         want = np.asarray(drift + g @ linear_feedback(K, x), np.float64)
         np.testing.assert_allclose(
             policy((K, fault), x), np.linalg.pinv(G) @ want, rtol=1e-4, atol=1e-5
+        )
+
+
+@pytest.mark.parametrize("name", ["pendulum", "cartpole"])
+def test_executed_and_nonlinear_episodes_take_the_batch_last_layout_unchanged(name):
+    """Built on a batch-last source (the LQR gain), both strategies' policies are
+    batch-last too, and their episodes ``vmap``-ped over faults and states equal those
+    of the same policy on an unmarked source (the ordinary layout) to float32
+    round-off."""
+    env = jaxtransfer.make(name, "clean")
+    A, B = jaxtransfer.linearize(env.system)
+    K = jaxtransfer.lqr(A, B, env.Q, 1.0)[0]
+    n, m = B.shape
+    rng = np.random.default_rng(3)
+    draw = lambda *shape: jnp.asarray(0.2 * rng.standard_normal(shape), jnp.float32)  # noqa: E731
+    faults = Fault(
+        F_A=jnp.eye(n)[None] + draw(4, n, n), F_B=jnp.eye(n)[None] + draw(4, n, n)
+    )
+    transforms = Transform(S=draw(4, m, n), M=jnp.eye(m)[None] + draw(4, m, m))
+    x0s = jaxtransfer.initial_states(env, 3, seed=2)
+    unmarked = lambda K, x: linear_feedback(K, x)  # noqa: E731
+
+    def returns(policy, extra):
+        run = lambda f, e: jax.vmap(  # noqa: E731
+            lambda x0: episode_return(env, policy, (K, e), f, x0)[0]
+        )(x0s)
+        return jax.jit(jax.vmap(run))(faults, extra)
+
+    for make, extra in (
+        (lambda s: strategies.make_executed_policy(s, env.action_limit), transforms),
+        (lambda s: strategies.make_nonlinear_policy(env, s), faults),
+    ):
+        assert make(linear_feedback).batch_last
+        assert not getattr(make(unmarked), "batch_last", False)
+        np.testing.assert_allclose(
+            returns(make(linear_feedback), extra),
+            returns(make(unmarked), extra),
+            rtol=2e-5,
         )
 
 

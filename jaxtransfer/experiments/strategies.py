@@ -28,6 +28,7 @@ Everything is a pure function of pytrees, ``jit``-ed and ``vmap``-ed over faults
 experiment that uses it.
 """
 
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -36,7 +37,13 @@ import jax.numpy as jnp
 import optax
 
 from jaxtransfer import metrics
-from jaxtransfer._linalg import cholesky_factor, cholesky_solve, entries
+from jaxtransfer._linalg import (
+    cholesky_factor,
+    cholesky_solve,
+    entries,
+    matmul,
+    matvec_columns,
+)
 from jaxtransfer.control.ilqr import box_qp
 from jaxtransfer.env import Env, sample_initial_states
 from jaxtransfer.faults import Fault
@@ -99,24 +106,28 @@ def make_nonlinear_policy(env: Env, source_policy: AnyPolicy) -> AnyPolicy:
     """``u = (F_B g(x))^+ ((I - F_A) f(x) + g(x) u_s)`` with params ``(source_params,
     Fault)``; the pseudo-inverse of the ``(n, m)`` matrix ``F_B g(x)`` by its Gram
     matrix (zero where ``F_B g(x)`` vanishes), solved in closed form: a division for
-    one input, an unrolled Cholesky for several. No LAPACK call sits inside the
-    rollouts' loops: there each is a batched custom call per step (one input: 2.7x
-    the strategy's run time on the cart-pole), and with several inputs the
+    one input, an unrolled Cholesky for several.
+
+    Every product is elementwise (:mod:`jaxtransfer._linalg`), so that a step of the
+    rollouts' loops fuses over the batch: with ``@`` each product was a batched
+    ``dot`` per step, and the policy's forecast cost 5x the plain transform's; with a
+    LAPACK solve there, a batched custom call per step (one input), and the
     spacecraft's chunk program hung on XLA:CPU (docs/safety.md)."""
     system, params = env.system, env.system.nominal_params
 
     def reallocate(fault: Fault, x, u_s):
         g = system.input_field(params, x)
-        want = (jnp.eye(x.shape[-1], dtype=x.dtype) - fault.F_A) @ system.drift(
-            params, x
-        )
-        want = want + g @ u_s
-        G = fault.F_B @ g
-        gram = G.T @ G
-        scale = jnp.trace(gram)
-        gram = gram + (1e-7 * scale + 1e-30) * jnp.eye(gram.shape[0], dtype=x.dtype)
-        rhs = G.T @ want
-        if gram.shape[0] == 1:
+        eye = jnp.eye(x.shape[-1], dtype=x.dtype)
+        want = matvec_columns(eye - fault.F_A, system.drift(params, x))
+        want = want + matvec_columns(g, u_s)
+        G = matmul(fault.F_B, g)
+        Gt = jnp.swapaxes(G, -1, -2)
+        gram = matmul(Gt, G)
+        m = gram.shape[0]
+        scale = functools.reduce(jnp.add, [gram[i, i] for i in range(m)])
+        gram = gram + (1e-7 * scale + 1e-30) * jnp.eye(m, dtype=x.dtype)
+        rhs = matvec_columns(Gt, want)
+        if m == 1:
             u = rhs / gram[0]
         else:
             factor = cholesky_factor(entries(gram))
@@ -261,6 +272,37 @@ def forecast(
     per_model = lambda model: jax.vmap(run, (None, 0, 0))(model, x0s, keys)  # noqa: E731
     returns = jax.vmap(per_model)(models)
     return Forecast(returns=returns[0], draws=returns[1:].mean(-1))
+
+
+def forecast_candidates(
+    env: Env,
+    candidates: dict[str, "Candidate"],
+    models: Fault,
+    x0s: jax.Array,
+    keys: jax.Array | None = None,
+    *,
+    clip: bool = True,
+) -> dict[str, Forecast]:
+    """:func:`forecast` of each of ``candidates``, those with the same policy function
+    and params structure as one rollout ``vmap``-ped over their stacked params (the
+    LQR's ``source`` and ``ce``, and ``plain`` and ``refined``): one loop where there
+    were several, which XLA compiles once."""
+    groups: dict = {}
+    for name, candidate in candidates.items():
+        leaves, tree = jax.tree.flatten(candidate.params)
+        shapes = tuple((jnp.shape(a), jnp.result_type(a)) for a in leaves)
+        groups.setdefault((candidate.policy, tree, shapes), []).append(name)
+    out = {}
+    for (policy, *_), names in groups.items():
+        params = jax.tree.map(
+            lambda *p: jnp.stack(p), *(candidates[n].params for n in names)
+        )
+        stacked = jax.vmap(
+            lambda p: forecast(env, policy, p, models, x0s, keys, clip=clip)  # noqa: B023
+        )(params)
+        for i, name in enumerate(names):
+            out[name] = Forecast(stacked.returns[i], stacked.draws[i])
+    return out
 
 
 def sampling_factor(states: int, episodes: int = 0) -> float:
@@ -425,17 +467,12 @@ def run_strategies(
         "structured_rank": fit.rank,
         "structured_residual": fit.residual,
     }
-    forecasts, realised = {}, {}
-    for name, candidate in {"source": source, **candidates}.items():
-        forecasts[name] = forecast(
-            env,
-            candidate.policy,
-            candidate.params,
-            models,
-            x0s_forecast,
-            forecast_keys,
-            clip=clip,
-        )
+    everyone = {"source": source, **candidates}
+    forecasts = forecast_candidates(
+        env, everyone, models, x0s_forecast, forecast_keys, clip=clip
+    )
+    realised = {}
+    for name, candidate in everyone.items():
         low, high = interval(forecasts[name], episodes, gate.width)
         out |= {
             f"forecast_{name}": forecasts[name].mean,
