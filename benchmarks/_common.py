@@ -2,6 +2,7 @@
 
 import os
 import resource
+import shlex
 import subprocess
 import sys
 import time
@@ -124,7 +125,7 @@ def provenance(argv: list[str] | None = None) -> dict:
 
     argv = sys.argv if argv is None else argv
     return {
-        "command": "python " + " ".join([os.path.relpath(argv[0], ROOT), *argv[1:]]),
+        "command": "python " + shlex.join([os.path.relpath(argv[0], ROOT), *argv[1:]]),
         "commit": git_commit(),
         "machine": machine(),
         "imported_from": str(Path(jaxtransfer.__file__).resolve().parent),
@@ -202,9 +203,10 @@ def run_process(command: list[str], env: dict | None = None, timeout: float = 18
     )
 
 
-def chunk_config(system: str, controller: str, strategy: str, faults: int):
+def chunk_config(system: str, controller: str, strategy: str, faults: int, **overrides):
     """The :class:`~jaxtransfer.experiments.SweepConfig` of one chunk of ``faults``:
-    the system's actuator faults where it has actuators, else the diagonal family."""
+    the system's actuator faults where it has actuators, else the diagonal family;
+    ``overrides``: other fields."""
     from jaxtransfer import tasks
     from jaxtransfer.experiments import SweepConfig
 
@@ -216,6 +218,7 @@ def chunk_config(system: str, controller: str, strategy: str, faults: int):
         faults=faults,
         chunk_size=faults,
         strategy=strategy,
+        **overrides,
     )
 
 

@@ -24,6 +24,10 @@ It also records the StableHLO and optimised HLO sizes and the compiled program's
     python benchmarks/compile_profile.py --out results/benchmarks/compile_profile.json
     python benchmarks/compile_profile.py --controllers mpc --systems spacecraft \
         --faults 2 --out results/benchmarks/compile_profile_mpc_spacecraft.json
+
+``--config`` sets other :class:`~jaxtransfer.experiments.SweepConfig` fields of every
+chunk (run_all.sh profiles each strategy alone with a one-episode buffer and five
+forecast states, ``compile_profile_forecast5.json``).
 """
 
 import argparse
@@ -47,8 +51,11 @@ from _common import (  # noqa: E402
 SYSTEMS = ("temperature", "spring_mass", "pendulum", "cartpole")
 
 
-def child(system: str, controller_name: str, strategy: str, faults: int) -> dict:
-    """The timings of one chunk program, in this (fresh) process."""
+def child(
+    system: str, controller_name: str, strategy: str, faults: int, overrides: dict
+) -> dict:
+    """The timings of one chunk program, in this (fresh) process; ``overrides``:
+    :class:`~jaxtransfer.experiments.SweepConfig` fields of the chunk."""
     start = time.perf_counter()
     import jax
     import numpy as np
@@ -60,7 +67,7 @@ def child(system: str, controller_name: str, strategy: str, faults: int) -> dict
 
     out = {"import_s": time.perf_counter() - start}
 
-    config = chunk_config(system, controller_name, strategy, faults)
+    config = chunk_config(system, controller_name, strategy, faults, **overrides)
     env = tasks.make(config.system, config.preset)
     start = time.perf_counter()
     context = jax.block_until_ready(
@@ -87,7 +94,12 @@ def child(system: str, controller_name: str, strategy: str, faults: int) -> dict
 
 
 def profile(
-    system: str, controller_name: str, strategy: str, faults: int, timeout: float
+    system: str,
+    controller_name: str,
+    strategy: str,
+    faults: int,
+    timeout: float,
+    overrides: dict,
 ) -> dict:
     """:func:`child` in a fresh process, with its wall time, load and peak RSS."""
     command = [
@@ -98,6 +110,7 @@ def profile(
         controller_name,
         strategy,
         str(faults),
+        json.dumps(overrides),
     ]
     load_start, start = load(), time.perf_counter()
     proc = subprocess.run(command, capture_output=True, text=True, timeout=timeout)
@@ -119,15 +132,28 @@ def main():
     )
     parser.add_argument("--faults", type=int, default=256, help="faults of the chunk")
     parser.add_argument("--timeout", type=float, default=1800.0, help="s per process")
+    parser.add_argument(
+        "--config",
+        type=json.loads,
+        default={},
+        help="SweepConfig fields of every chunk, as JSON, e.g. '{\"buffer_episodes\": 1}'",
+    )
     parser.add_argument("--out", type=Path)
-    parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
+    parser.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        system, controller_name, strategy, faults = args.child
-        print(json.dumps(child(system, controller_name, strategy, int(faults))))
+        system, controller_name, strategy, faults, overrides = args.child
+        timings = child(
+            system, controller_name, strategy, int(faults), json.loads(overrides)
+        )
+        print(json.dumps(timings))
         return
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    result = provenance() | {"faults": args.faults, "profiles": {}}
+    result = provenance() | {
+        "faults": args.faults,
+        "config": args.config,
+        "profiles": {},
+    }
     cells = [
         (controller_name, strategy)
         for controller_name in args.controllers
@@ -137,7 +163,12 @@ def main():
         for system in args.systems:
             try:
                 row = profile(
-                    system, controller_name, strategy, args.faults, args.timeout
+                    system,
+                    controller_name,
+                    strategy,
+                    args.faults,
+                    args.timeout,
+                    args.config,
                 )
             except (RuntimeError, subprocess.TimeoutExpired) as error:
                 row = {"error": str(error).strip().splitlines()[-1]}

@@ -30,8 +30,9 @@ fit of ``P_t``, the estimated fault, both transforms, two CARE designs, 5 polici
   ``--memory-chunks``, in MiB per 1000 faults of a chunk.
 - ``strategies``: issue 12's cost, the command with ``--strategy all`` (the default)
   against ``--strategy none``, cold and cached, in fresh processes, both with the
-  sweep flags ``--strategy-flags`` (run_all.sh also measures the cheaper forecast of
-  five states into ``lqr_sweep_strategies_forecast5.json``).
+  sweep flags ``--strategy-flags`` (run_all.sh runs it alone: at the defaults into
+  ``lqr_sweep_strategies_default.json``, with 5 and 10 forecast states into
+  ``lqr_sweep_strategies_forecast{5,10}.json``).
 
 ``--skip`` leaves sections out, ``--systems`` systems (the devices run takes the spring
 and the memory run the cart-pole where they are listed, else the first and the last

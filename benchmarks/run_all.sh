@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Every benchmark figure of results/benchmarks.md, one after the other (they share the
 # machine's cores, so never run two at once, and run on a quiet machine: figures taken
-# above a load average of 1.5 are marked "loaded"), then the summary. About 4 hours on
+# above a load average of 1.5 are marked "loaded"), then the summary. About 4.5 hours on
 # the 2-core development machine, most of it lqr_sweep.py (~70 min), mpc_numpy.py and
 # ppo_sb3.py (SB3 trained on the paper's full budgets, ~45 min); each JSON records its
 # own wall_s. Needs the extras:
@@ -21,18 +21,29 @@ $PY benchmarks/trig_variants.py --out $OUT/trig_variants.json
 # The issue's NumPy reference (the spring, paper preset, 4096 rotation faults).
 $PY benchmarks/numpy_sweep.py --system spring_mass --family rotation_scale_random \
     --faults 4096 --preset paper --out $OUT/numpy_sweep.json
-# Targets 2-4, scaling, memory and issue 12's cost of the LQR sweep; then target 6 (the
+# Targets 2-4, scaling and memory of the LQR sweep; then target 6 (the
 # workers section) alone, so that it can be rerun alone.
-$PY benchmarks/lqr_sweep.py --faults 4096 --skip workers --out $OUT/lqr_sweep.json
+$PY benchmarks/lqr_sweep.py --faults 4096 --skip workers,strategies --out $OUT/lqr_sweep.json
 $PY benchmarks/lqr_sweep.py --faults 4096 \
     --skip library,stages,devices,scaling,memory,strategies --out $OUT/lqr_sweep_workers.json
-# Issue 12's cost with the forecast of five states (docs/safety.md, "The forecast's
-# cost"), as results/sweeps/rerun_strategies.sh section 8 runs it.
+# Issue 12's cost at the defaults (lqr_sweep.py's strategies section, run apart), and
+# with the forecast of 5 and 10 states (docs/safety.md, "The forecast's
+# cost"), as results/sweeps/rerun_strategies.sh sections 8 and 9 run it.
 $PY benchmarks/lqr_sweep.py --faults 4096 --skip library,stages,workers,devices,scaling,memory \
-    --strategy-flags "--buffer-episodes 1 --states-per-fault true --forecast-episodes 5" \
-    --out $OUT/lqr_sweep_strategies_forecast5.json
+    --out $OUT/lqr_sweep_strategies_default.json
+for K in 5 10; do
+    $PY benchmarks/lqr_sweep.py --faults 4096 \
+        --skip library,stages,workers,devices,scaling,memory \
+        --strategy-flags "--buffer-episodes 1 --states-per-fault true --forecast-episodes $K" \
+        --out $OUT/lqr_sweep_strategies_forecast$K.json
+done
 # What bounds targets 2-3: context, tracing and XLA compile of one chunk, per system.
 $PY benchmarks/compile_profile.py --faults 256 --out $OUT/compile_profile.json
+# Issue 12: each strategy's own cost per chunk, with the forecast of five states.
+$PY benchmarks/compile_profile.py --faults 256 \
+    --strategies none plain executed nonlinear ce refined all \
+    --config '{"buffer_episodes": 1, "states_per_fault": true, "forecast_episodes": 5}' \
+    --out $OUT/compile_profile_forecast5.json
 # Target 5, and MPC against the per-fault finite-difference loop.
 $PY benchmarks/mpc_numpy.py --faults 4096 --out $OUT/mpc_numpy.json
 $PY benchmarks/mpc_throughput.py --faults 4096 --repeats 1 --out $OUT/mpc_throughput.json

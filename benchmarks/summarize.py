@@ -670,7 +670,8 @@ def compile_section(result: dict) -> list[str]:
         "## What a cold process pays before the first result (`compile_profile.py`)",
         "",
         f"{provenance(result)}; one LQR chunk of {result['faults']} diagonal faults per "
-        "system, a fresh process each, persistent compilation cache off. Tracing "
+        f"system{_config_note(result)}, a fresh process each, persistent compilation "
+        "cache off. Tracing "
         "(lower) is paid by every process, cached or not; the cache saves the XLA "
         "compile.",
         "",
@@ -706,6 +707,12 @@ def compile_section(result: dict) -> list[str]:
             "15 s for the whole cold sweep).",
         ]
     return [*lines, ""]
+
+
+def _config_note(result: dict) -> str:
+    config = result.get("config") or {}
+    settings = ", ".join(f"`{k}={json.dumps(v)}`" for k, v in config.items())
+    return f" ({settings})" if settings else ""
 
 
 def _workers_line(w: dict) -> str:
@@ -814,9 +821,11 @@ def _strategies_line(st: dict) -> str:
 
 
 def strategies_section(result: dict) -> list[str]:
+    flags = result["strategies"]["command"].split("--strategy none|all")[-1].strip()
+    settings = f"with `{flags}`" if flags else "at the defaults"
     return [
-        "## The strategies' cost with five forecast states (`lqr_sweep.py`, strategies "
-        "section alone)",
+        f"## The strategies' cost {settings} (`lqr_sweep.py`, strategies section "
+        "alone)",
         "",
         provenance(result),
         "",
@@ -954,8 +963,11 @@ SECTIONS = (
     ("soa_rollout", soa_section),
     ("lqr_sweep", lqr_section),
     ("lqr_sweep_workers", workers_section),
+    ("lqr_sweep_strategies_default", strategies_section),
     ("lqr_sweep_strategies_forecast5", strategies_section),
+    ("lqr_sweep_strategies_forecast10", strategies_section),
     ("compile_profile", compile_section),
+    ("compile_profile_forecast5", compile_section),
     ("numpy_sweep", numpy_sweep_section),
     ("mpc_numpy", mpc_numpy_section),
     ("mpc_throughput", mpc_section),

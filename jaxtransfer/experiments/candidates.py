@@ -137,8 +137,8 @@ def evaluate(
     transformed = make_transformed_policy(policy)
     identified = adaptation.identified
     gate = gate_settings(env, config)
-    fit = structured_estimate(env, adaptation.buffer, rcond=gate.rcond)
-    estimate = fit[0]
+    structured = structured_estimate(env, adaptation.buffer, rcond=gate.rcond)
+    estimate = structured[0]
     if adaptation.B_t_hat.shape[1] == 1:
         executed = Candidate(make_executed_policy(policy, limit), (params, identified))
     else:
@@ -186,7 +186,7 @@ def evaluate(
         Candidate(policy, params, realised["source"]),
         candidates,
         adaptation.buffer,
-        fit,
+        structured,
         key,
         gate,
         noise,

@@ -110,9 +110,9 @@ def make_nonlinear_policy(env: Env, source_policy: AnyPolicy) -> AnyPolicy:
 
     Every product is elementwise (:mod:`jaxtransfer._linalg`), so that a step of the
     rollouts' loops fuses over the batch: with ``@`` each product was a batched
-    ``dot`` per step, and the policy's forecast cost 5x the plain transform's; with a
-    LAPACK solve there, a batched custom call per step (one input), and the
-    spacecraft's chunk program hung on XLA:CPU (docs/safety.md)."""
+    ``dot`` per step (docs/safety.md, "The forecast's cost"); with a LAPACK solve
+    there, a batched custom call per step, and the spacecraft's chunk program hung on
+    XLA:CPU (docs/safety.md)."""
     system, params = env.system, env.system.nominal_params
 
     def reallocate(fault: Fault, x, u_s):
@@ -414,7 +414,7 @@ def run_strategies(
     source: Candidate,
     candidates: dict[str, Candidate],
     buffer: Trajectory,
-    estimate: tuple,
+    structured: tuple,
     key: jax.Array,
     gate: GateSettings,
     noise: tuple[jax.Array, jax.Array] | None = None,
@@ -423,9 +423,9 @@ def run_strategies(
 ) -> dict[str, jax.Array]:
     """Evaluate, forecast and gate the ``candidates`` on one fault (``vmap`` it).
 
-    ``estimate``: ``structured_estimate(env, buffer, rcond=gate.rcond)``, the main fit
-    (the one ``nonlinear`` and ``refined`` were built on); ``key`` draws the bootstrap
-    of its refits; ``noise``, under a noisy preset, is ``(keys: (E,),
+    ``structured``: ``structured_estimate(env, buffer, rcond=gate.rcond)``, the main
+    fit (the one ``nonlinear`` and ``refined`` were built on); ``key`` draws the
+    bootstrap of its refits; ``noise``, under a noisy preset, is ``(keys: (E,),
     keys: (K,))``: the noise of the evaluation episodes (those the experiment's own
     policies met) and of the forecasts. ``clip``: whether the plant clips actions to
     its limit, in the evaluations and the forecasts alike.
@@ -454,7 +454,7 @@ def run_strategies(
         returns, hit = jax.vmap(run)(x0s, eval_keys)
         return returns, hit.any()
 
-    estimate, fit = estimate
+    estimate, fit = structured
     weights = bootstrap_weights(key, buffer.valid, gate.bootstrap)
     refits, _ = jax.vmap(
         lambda w: structured_estimate(env, buffer, w, rcond=gate.rcond)

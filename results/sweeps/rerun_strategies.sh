@@ -12,7 +12,8 @@
 # step 5 more: 10 min for the spacecraft's strategies (whose chunk program can hang
 # on XLA:CPU, docs/safety.md: kill it and rerun to resume), 2 h for PPO's and
 # 80 min for MPC's (1024 faults a cell there). Steps 6 and 7 (each fault with its own
-# states; the paper preset) take about 20 min and 15 min.
+# states; the paper preset) take about 20 min and 15 min, steps 8 and 9 (5 and 10
+# forecast states) about 6 min each at commit 496cef1.
 # `DRY=echo bash results/sweeps/rerun_strategies.sh` prints the commands instead. Not covered: the LQR pairs of rotation_scale_random,
 # whose folder also holds MPC sweeps (rerun them as its README says). `--system all`
 # in the older READMEs meant these four systems; it now includes the spacecraft.
@@ -167,3 +168,6 @@ tuned_cells $S/gate_tuning_paper $S/safe_adaptation_paper --preset paper \
 # (the forecasts are most of the strategies' cost), tuned again.
 tuned_cells $S/gate_tuning_forecast5 $S/safe_adaptation_forecast5 \
     --states-per-fault true --forecast-episodes 5
+# 9. The same with 10 forecast states (between sections 6 and 8).
+tuned_cells $S/gate_tuning_forecast10 $S/safe_adaptation_forecast10 \
+    --states-per-fault true --forecast-episodes 10
