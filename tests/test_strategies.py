@@ -107,6 +107,40 @@ def test_executed_and_nonlinear_episodes_take_the_batch_last_layout_unchanged(na
         )
 
 
+def test_candidates_sharing_a_policy_forecast_as_each_alone():
+    """π_s and CE (one linear feedback, two gains) go through one ``vmap``; the
+    executed transform alone: each forecast equals :func:`forecast` of it alone, to
+    float32 round-off."""
+    env = jaxtransfer.make("pendulum", "clean")
+    A, B = jaxtransfer.linearize(env.system)
+    K = jaxtransfer.lqr(A, B, env.Q, 1.0)[0]
+    executed = strategies.make_executed_policy(linear_feedback, env.action_limit)
+    candidates = {
+        "source": strategies.Candidate(linear_feedback, K),
+        "ce": strategies.Candidate(linear_feedback, 1.3 * K),
+        "executed": strategies.Candidate(
+            executed, (K, Transform(S=0.1 * K, M=jnp.eye(1)))
+        ),
+    }
+    rng = np.random.default_rng(4)
+    models = Fault(
+        F_A=jnp.asarray(np.eye(2) + 0.1 * rng.standard_normal((3, 2, 2)), jnp.float32),
+        F_B=jnp.asarray(np.eye(2) + 0.1 * rng.standard_normal((3, 2, 2)), jnp.float32),
+    )
+    x0s = jaxtransfer.initial_states(env, 4, seed=1)
+    together = jax.jit(
+        lambda m: strategies.forecast_candidates(env, candidates, m, x0s)
+    )(models)
+    assert set(together) == set(candidates)
+    for name, c in candidates.items():
+        alone = jax.jit(
+            lambda m, c=c: strategies.forecast(env, c.policy, c.params, m, x0s)
+        )(models)
+        np.testing.assert_allclose(together[name].returns, alone.returns, rtol=1e-5)
+        np.testing.assert_allclose(together[name].draws, alone.draws, rtol=1e-5)
+    assert not np.allclose(together["source"].returns, together["ce"].returns)
+
+
 def test_refinement_does_not_lower_the_model_return():
     env = jaxtransfer.make("spring_mass", "clean")
     A, B = jaxtransfer.linearize(env.system)
