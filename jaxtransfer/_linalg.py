@@ -40,6 +40,12 @@ def matmul(A: jax.Array, B: jax.Array) -> jax.Array:
     return functools.reduce(jnp.add, terms)
 
 
+def trace(M: jax.Array) -> jax.Array:
+    """``tr M`` for ``M: (..., p, p)`` -> ``(...)``, by unrolled adds (a reduce, which
+    XLA:CPU keeps out of a loop's fusion, is avoided)."""
+    return functools.reduce(jnp.add, [M[..., i, i] for i in range(M.shape[-1])])
+
+
 def broadcast_batch(*arrays: jax.Array) -> list[jax.Array]:
     """Broadcast the leading (batch) axes of matrices ``(..., p, q)`` to a common shape.
 
@@ -281,8 +287,7 @@ def routh_hurwitz(M: jax.Array) -> jax.Array:
     for k in range(1, n + 1):
         N = matmul(M, N) + coefficients[-1][..., None, None] * eye
         MN = matmul(M, N)
-        trace = functools.reduce(jnp.add, [MN[..., i, i] for i in range(n)])
-        coefficients.append(-trace / k)
+        coefficients.append(-trace(MN) / k)
     # Routh array rows: [a0, a2, a4, ...], [a1, a3, ...], then the recurrence.
     width = n // 2 + 1
     pad = lambda row: row + [jnp.zeros_like(coefficients[0])] * (width - len(row))  # noqa: E731

@@ -48,8 +48,9 @@ included, is in the key of the compiled evaluator."""
 def chunk_evaluator(env: Env, config: SweepConfig) -> Callable:
     """``jit(vmap(per_fault))`` over ``(faults, indices)`` for ``config``'s
     controller, compiled once per setting of the fields but :data:`NOT_TRACED`;
-    ``indices: (N,)`` int32 are the faults' positions in the sweep. With ``config.devices > 1``, a ``shard_map`` of it over
-    that many local devices: each runs its slice of the chunk, nothing is exchanged."""
+    ``indices: (N,)`` int32 are the faults' positions in the sweep. With
+    ``config.devices > 1``, a ``shard_map`` of it over that many local devices: each
+    runs its slice of the chunk, nothing is exchanged."""
     experiment = controller(config.controller)
     key = (env, *(v for k, v in vars(config).items() if k not in NOT_TRACED))
     if key not in _COMPILED:

@@ -28,7 +28,6 @@ Everything is a pure function of pytrees, ``jit``-ed and ``vmap``-ed over faults
 experiment that uses it.
 """
 
-import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -43,6 +42,7 @@ from jaxtransfer._linalg import (
     entries,
     matmul,
     matvec_columns,
+    trace,
 )
 from jaxtransfer.control.ilqr import box_qp
 from jaxtransfer.env import Env, sample_initial_states
@@ -121,12 +121,11 @@ def make_nonlinear_policy(env: Env, source_policy: AnyPolicy) -> AnyPolicy:
         want = matvec_columns(eye - fault.F_A, system.drift(params, x))
         want = want + matvec_columns(g, u_s)
         G = matmul(fault.F_B, g)
-        Gt = jnp.swapaxes(G, -1, -2)
-        gram = matmul(Gt, G)
+        gram = matmul(G.T, G)
         m = gram.shape[0]
-        scale = functools.reduce(jnp.add, [gram[i, i] for i in range(m)])
+        scale = trace(gram)
         gram = gram + (1e-7 * scale + 1e-30) * jnp.eye(m, dtype=x.dtype)
-        rhs = matvec_columns(Gt, want)
+        rhs = matvec_columns(G.T, want)
         if m == 1:
             u = rhs / gram[0]
         else:
