@@ -53,16 +53,19 @@ def outcomes(J, J_reference, diverged=None, diverged_reference=None) -> np.ndarr
     Returns:
         ``(N,)`` int8 outcomes: by the tolerance of ``J_reference`` where neither
         diverged; harmful where only the policy diverged, positive where only the
-        reference did, excluded where both did.
+        reference did, excluded where both did. A return that is not a finite
+        number counts as diverged (never as a tie).
     """
     J, J_ref = np.asarray(J, np.float64), np.asarray(J_reference, np.float64)
     tau = tolerance(J_ref)
     out = np.where(J_ref + tau < J, POSITIVE, np.where(J_ref - tau > J, HARMFUL, TIE))
+    d, d_ref = ~np.isfinite(J), ~np.isfinite(J_ref)
     if diverged is not None:
-        d, d_ref = np.asarray(diverged, bool), np.asarray(diverged_reference, bool)
-        out = np.where(d & ~d_ref, HARMFUL, out)
-        out = np.where(d_ref & ~d, POSITIVE, out)
-        out = np.where(d & d_ref, EXCLUDED, out)
+        d = d | np.asarray(diverged, bool)
+        d_ref = d_ref | np.asarray(diverged_reference, bool)
+    out = np.where(d & ~d_ref, HARMFUL, out)
+    out = np.where(d_ref & ~d, POSITIVE, out)
+    out = np.where(d & d_ref, EXCLUDED, out)
     return out.astype(np.int8)
 
 

@@ -181,7 +181,7 @@ def _episode_loop(
             done = done | terminated
         else:
             valid = jnp.ones(shape, bool)
-        out_of_bounds = [jnp.abs(c) >= bound for c in xs_next]
+        out_of_bounds = [~(jnp.abs(c) < bound) for c in xs_next]  # NaN included
         hit = functools.reduce(jnp.logical_or, out_of_bounds, hit)
         ys_next = measure(xs_next, index + 1) if sensed else xs_next
         carry = (xs_next, fs_next, ys_next if sensed else (), done, memory)
@@ -375,7 +375,7 @@ def episode_return(
 
     The same episode as :func:`rollout`, without materialising the ``(T, ...)``
     trajectory: what evaluation over thousands of faults needs. ``diverged`` says the
-    state hit ``env.state_bound`` (an unstable closed loop).
+    state hit ``env.state_bound`` (an unstable closed loop) or became NaN.
     """
     (*_, total, hit), _ = _scan_episode(
         env, policy, policy_params, params, fault, x0, clip, _record_nothing, key
@@ -392,8 +392,9 @@ def flatten_episodes(trajectories: Trajectory):
 
 
 def diverged(env: Env, trajectory: Trajectory) -> jax.Array:
-    """Whether the episode hit ``env.state_bound`` (an unstable closed loop). Bool."""
-    return jnp.any(jnp.abs(trajectory.x_next) >= env.state_bound)
+    """Whether the episode hit ``env.state_bound`` (an unstable closed loop) or left
+    the numbers (a NaN state). Bool."""
+    return jnp.any(~(jnp.abs(trajectory.x_next) < env.state_bound))
 
 
 def episode_returns(

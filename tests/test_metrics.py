@@ -32,6 +32,15 @@ def test_divergence_is_an_outcome_and_both_diverged_are_excluded():
     assert rates["tie"]["rate"] == 0.0
 
 
+def test_a_return_that_is_not_a_number_counts_as_diverged_never_as_a_tie():
+    J_s = np.array([-10.0, np.nan, np.nan, -10.0, -10.0])
+    J = np.array([np.nan, -10.0, np.nan, -np.inf, -10.0])
+    out = metrics.outcomes(J, J_s)
+    np.testing.assert_array_equal(out, [HARMFUL, POSITIVE, EXCLUDED, HARMFUL, TIE])
+    flagged = metrics.outcomes(J, J_s, np.zeros(5, bool), np.zeros(5, bool))
+    np.testing.assert_array_equal(flagged, out)
+
+
 def test_normalised_jumpstart_is_undefined_where_the_oracle_is_not_better():
     J_s = np.array([-10.0, -10.0, -4.0, -10.0])
     J_t = np.array([-4.0, -12.0, -3.0, -4.0])

@@ -28,6 +28,42 @@ def test_executed_transforms_the_clipped_source_action():
     np.testing.assert_allclose(policy((K, transform), large), [0.25 + 2.0])
 
 
+@pytest.mark.parametrize("columns", ["independent", "one zero", "collinear"])
+def test_box_allocation_is_scipys_bounded_least_squares(columns):
+    """``executed`` for several inputs against SciPy's ``lsq_linear`` on the box. With
+    an input the buffer never moved (a zero column of ``B_t``) or two that move the
+    state alike (collinear columns, where float32 Cholesky of ``B_t^T B_t`` with an
+    absolute ridge of 1e-8 returned NaN) the minimiser is not unique: the actions must
+    be finite and reach the same residual."""
+    from scipy.optimize import lsq_linear
+
+    rng = np.random.default_rng(3)
+    n, m = 6, 3
+    B_t = rng.standard_normal((n, m)) * [30.0, 1.0, 0.5]  # columns of unequal scale
+    if columns == "one zero":
+        B_t[:, 2] = 0.0
+    elif columns == "collinear":
+        B_t[:, 2] = 0.5 * B_t[:, 0]
+    A_s, A_t = rng.standard_normal((2, n, n))
+    B_s = rng.standard_normal((n, m))
+    K = rng.standard_normal((m, n))
+    model = strategies.Allocation(
+        *(jnp.asarray(a, jnp.float32) for a in (A_s, B_s, A_t, B_t))
+    )
+    policy = jax.jit(strategies.make_allocation_policy(linear_feedback, limit=1.0))
+    for x in 0.5 * rng.standard_normal((20, n)):
+        u = np.asarray(policy((jnp.asarray(K, jnp.float32), model), jnp.float32(x)))
+        r = (A_s - A_t) @ x + B_s @ np.clip(-K @ x, -1.0, 1.0)
+        best = lsq_linear(B_t, r, bounds=(-1.0, 1.0), tol=1e-12)
+        assert np.isfinite(u).all() and np.abs(u).max() <= 1.0
+        residual = np.linalg.norm(B_t @ u - r)
+        np.testing.assert_allclose(
+            residual, np.linalg.norm(B_t @ best.x - r), rtol=1e-4
+        )
+        if columns == "independent":
+            np.testing.assert_allclose(u, best.x, atol=1e-4)
+
+
 def test_nonlinear_transform_reproduces_the_source_state_change():
     env = jaxtransfer.make("pendulum", "clean")
     params = env.system.nominal_params
@@ -525,6 +561,28 @@ def test_only_sweeps_with_strategies_carry_the_strategies_version(monkeypatch):
         name for name, config in configs.items() if config.fingerprint() != before[name]
     }
     assert moved == {"lqr, all", "lqr, plain", "mpc, all", "ppo, all"}
+
+
+def test_only_strategy_sweeps_with_several_inputs_carry_the_allocation_version(
+    monkeypatch,
+):
+    from jaxtransfer.experiments import SweepConfig
+
+    configs = {
+        "spacecraft, all": SweepConfig(system="spacecraft", controller="lqr"),
+        "spacecraft, none": SweepConfig(
+            system="spacecraft", controller="lqr", strategy="none"
+        ),
+        "spring_mass, all": SweepConfig(system="spring_mass", controller="lqr"),
+    }
+    before = {name: config.fingerprint() for name, config in configs.items()}
+    monkeypatch.setattr(
+        strategies, "ALLOCATION_VERSION", strategies.ALLOCATION_VERSION + 1
+    )
+    moved = {
+        name for name, config in configs.items() if config.fingerprint() != before[name]
+    }
+    assert moved == {"spacecraft, all"}
 
 
 def test_the_gates_settings_key_only_sweeps_that_run_strategies():

@@ -11,7 +11,7 @@ from numpy_reference import FIELDS, paper_episode
 from jaxtransfer import Fault, linearize, make, no_fault
 from jaxtransfer.control import linear_feedback
 from jaxtransfer.env import EnvState, initial_states, reset, step
-from jaxtransfer.rollout import diverged, evaluate, rollout
+from jaxtransfer.rollout import diverged, episode_return, evaluate, rollout
 from jaxtransfer.systems import NAMES, vector_field
 
 RNG = np.random.default_rng(0)
@@ -200,3 +200,13 @@ def test_unstable_fault_is_bounded_and_flagged():
     assert float(jnp.abs(traj.x_next).max()) == env.state_bound
     calm = rollout(env, zero, None, no_fault(2), jnp.asarray([0.5, 0.0], jnp.float32))
     assert not bool(diverged(env, calm))
+
+
+def test_a_nan_state_is_flagged_as_diverged():
+    env = make("spring_mass", "clean")
+    nan = lambda params, x: jnp.full(1, jnp.nan, jnp.float32)  # noqa: E731
+    x0 = jnp.asarray([0.5, 0.0], jnp.float32)
+    traj = rollout(env, nan, None, no_fault(2), x0)
+    assert bool(jnp.isnan(traj.x_next).all()) and bool(diverged(env, traj))
+    total, hit = episode_return(env, nan, None, no_fault(2), x0)
+    assert bool(jnp.isnan(total)) and bool(hit)

@@ -250,7 +250,8 @@ class SweepConfig:
         fields, the controller's own options (the strategies' settings only where it
         runs strategies; :data:`LATER_FIELDS` only where set), :data:`RESULTS_VERSION`
         and, for a sweep that runs strategies,
-        :data:`~jaxtransfer.experiments.strategies.STRATEGIES_VERSION`."""
+        :data:`~jaxtransfer.experiments.strategies.STRATEGIES_VERSION` (with several
+        inputs also :data:`~jaxtransfer.experiments.strategies.ALLOCATION_VERSION`)."""
         from jaxtransfer.experiments import candidates, strategies
 
         options = get_controller(self.controller).options
@@ -267,6 +268,8 @@ class SweepConfig:
         fields["results_version"] = RESULTS_VERSION
         if runs_strategies:
             fields["strategies_version"] = strategies.STRATEGIES_VERSION
+            if tasks.make(self.system, self.preset).system.action_dim > 1:
+                fields["allocation_version"] = strategies.ALLOCATION_VERSION
         digest = hashlib.sha256(json.dumps(fields, sort_keys=True).encode())
         return digest.hexdigest()[:16]
 

@@ -64,6 +64,10 @@ STRATEGIES_VERSION = 1
 change alters what the strategies compute. 1: their own :data:`STREAMS` (before, the
 forecast states drew from stream 2 and fault ``i``'s bootstrap from
 ``fold_in(key(seed), i)``, keys other streams use)."""
+ALLOCATION_VERSION = 1
+"""Enters the fingerprint of strategy sweeps on systems with several inputs (only
+theirs): bump it when a change alters the box allocation of ``executed``. 1: the ridge
+:data:`ALLOCATION_RIDGE` (before: an absolute ``1e-8``)."""
 
 
 def make_executed_policy(source_policy: AnyPolicy, limit: float) -> AnyPolicy:
@@ -85,15 +89,25 @@ class Allocation(NamedTuple):
     B_t: jax.Array
 
 
+ALLOCATION_RIDGE = 1e-5
+"""The box allocation's ridge on ``B_t^T B_t``, relative to its diagonal (each input in
+its own scale), above float32's round-off: an input that the buffer never moved leaves
+a zero column in the identified ``B_t``, and with an absolute ``1e-8`` the float32
+Cholesky of ``B_t^T B_t`` returned NaN actions on a third of the spacecraft's actuator
+faults. An exactly zero column gets ``1e-12 trace(B_t^T B_t)``."""
+
+
 def make_allocation_policy(source_policy: AnyPolicy, limit: float) -> AnyPolicy:
-    """``executed`` for several inputs: ``u = argmin_{|u| <= limit} ||B_t u - r||^2``,
-    ``r = (A_s - A_t) x + B_s clip(u_s)``, by the projected-Newton box QP; params
-    ``(source_params, Allocation)``."""
+    """``executed`` for several inputs: ``u = argmin_{|u| <= limit} ||B_t u - r||^2``
+    (with the ridge :data:`ALLOCATION_RIDGE`), ``r = (A_s - A_t) x + B_s clip(u_s)``,
+    by the projected-Newton box QP; params ``(source_params, Allocation)``."""
 
     def allocate(model: Allocation, x, u_s):
         u_s = jnp.clip(u_s, -limit, limit)
         r = (model.A_s - model.A_t) @ x + model.B_s @ u_s
-        H = model.B_t.T @ model.B_t + 1e-8 * jnp.eye(model.B_t.shape[1])
+        H = model.B_t.T @ model.B_t
+        floor = 1e-12 * trace(H) + 1e-30  # a column that is exactly zero
+        H = H + jnp.diag(ALLOCATION_RIDGE * jnp.diagonal(H) + floor)
         u, _ = box_qp(
             H, -model.B_t.T @ r, -limit * jnp.ones_like(u_s), limit * jnp.ones_like(u_s)
         )
