@@ -9,8 +9,8 @@
 # stopped (commit the unfinished sweep's chunk folder with `git add -f` if a session
 # may end first). Steps 1-4 take about 1.5 h on the 2-core development machine (step 3
 # took 27 min and step 4 10 min at commit 9412ada, sharing the cores with the tests);
-# step 5 more: 10 min for the spacecraft's strategies (whose chunk program can hang
-# on XLA:CPU, docs/safety.md: kill it and rerun to resume), 2 h for PPO's and
+# step 5 more: 30 min for the spacecraft's three strategy sweeps (8.5, 7 and 12 min at
+# commit 4912304, in pinned workers), 2 h for PPO's and
 # 80 min for MPC's (1024 faults a cell there). Steps 6 and 7 (each fault with its own
 # states; the paper preset) take about 20 min and 15 min, steps 8 and 9 (5 and 10
 # forecast states) about 6 min each at commit 496cef1.
@@ -116,11 +116,12 @@ $DRY "$BIN/python" -m jaxtransfer.experiments.buffer_study --out $S/buffer_study
 
 # 5. Where the strategies had not run: several inputs (the spacecraft), PPO and MPC.
 # shellcheck disable=SC2086
+# In two workers pinned to one CPU each: a one-CPU process runs jaxlib's LAPACK
+# kernels inline, where two threads can deadlock in them (docs/safety.md).
 sweep --system spacecraft --controller lqr --faults 1024 --buffer-episodes 1 \
-    --family actuators $CLEAN --out $S/safe_adaptation/actuators
-# The same with the buffer excited about pi_s's executed action (docs/safety.md), in
-# two workers pinned to one CPU each: a one-CPU process runs jaxlib's LAPACK kernels
-# inline, where two threads can deadlock in them.
+    --family actuators $CLEAN --workers 2 --pin-workers \
+    --out $S/safe_adaptation/actuators
+# The same with the buffer excited about pi_s's executed action (docs/safety.md).
 # shellcheck disable=SC2086
 sweep --system spacecraft --controller lqr --faults 1024 --buffer-episodes 1 \
     --family actuators $CLEAN --buffer-dither 0.1 --chunk-size 128 --workers 2 \
