@@ -174,13 +174,15 @@ tuned_cells $S/gate_tuning_forecast10 $S/safe_adaptation_forecast10 \
     --states-per-fault true --forecast-episodes 10
 # 10. The dithered spacecraft with each fault's own states: its seed-1 tuning sweep,
 # its gate, and the seed-0 evaluation under it (1024 faults each, as in step 5; about
-# 8 min each at commit a9f131f).
+# 7 min each at commit 021e06a).
 SPACECRAFT=(--system spacecraft --family actuators --buffer-episodes 1 \
     --buffer-dither 0.1 --states-per-fault true --chunk-size 128 --workers 2 \
     --pin-workers)
 sweep "${SPACECRAFT[@]}" "${LQR[@]}" \
     --out $S/gate_tuning_actuators_per_fault/actuators_dither_buffer1
 $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate \
+    $S/gate_tuning_actuators_per_fault
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --predictive \
     $S/gate_tuning_actuators_per_fault
 # shellcheck disable=SC2046  # the gate's options
 sweep "${SPACECRAFT[@]}" --controller lqr --faults 1024 \
