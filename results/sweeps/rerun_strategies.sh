@@ -188,3 +188,7 @@ $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --predictive \
 sweep "${SPACECRAFT[@]}" --controller lqr --faults 1024 \
     $(gate $S/gate_tuning_actuators_per_fault/tuning.json) \
     --out $S/safe_adaptation_per_fault/actuators_dither
+# 11. Section 6 under noise, with the cut-off chosen by cross-validation (the setting
+# docs/safety.md recommends there).
+tuned_cells $S/gate_tuning_noisy_per_fault $S/safe_adaptation_noisy_per_fault \
+    --preset noisy --states-per-fault true --fit-rcond gcv
