@@ -191,4 +191,4 @@ sweep "${SPACECRAFT[@]}" --controller lqr --faults 1024 \
 # 11. Section 6 under noise, with the cut-off chosen by cross-validation (the setting
 # docs/safety.md recommends there).
 tuned_cells $S/gate_tuning_noisy_per_fault $S/safe_adaptation_noisy_per_fault \
-    --preset noisy --states-per-fault true --fit-rcond gcv
+    --preset noisy --states-per-fault true --fit-rcond gcv  # 16 min at commit 836db9e
