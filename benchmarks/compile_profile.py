@@ -121,6 +121,23 @@ def profile(
     return figure(wall, load_start, load(), **timings)
 
 
+def _check_config(parser: argparse.ArgumentParser, args) -> None:
+    """Refuse a ``--config`` that no chunk could take, before any child starts."""
+    from jaxtransfer.experiments.config import field_defaults
+
+    if not isinstance(args.config, dict):
+        parser.error(f"--config must be a JSON object of fields, got {args.config!r}")
+    unknown = sorted(set(args.config) - set(field_defaults()))
+    if unknown:
+        parser.error(f"--config: {unknown} are not SweepConfig fields")
+    for system in args.systems:
+        for strategy in args.strategies:
+            try:
+                chunk_config(system, "lqr", strategy, args.faults, **args.config)
+            except (TypeError, ValueError) as error:
+                parser.error(f"--config: {error}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--systems", nargs="+", default=list(SYSTEMS))
@@ -148,6 +165,7 @@ def main():
         )
         print(json.dumps(timings))
         return
+    _check_config(parser, args)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     result = provenance() | {
         "faults": args.faults,

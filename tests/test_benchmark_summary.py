@@ -86,3 +86,22 @@ def test_provenance_names_the_host_reference_where_recorded(summarize):
     result["host_reference"] = {"python_loop_s": 0.21, "scipy_care_s": 0.3}
     text = summarize.provenance(result)
     assert text.endswith("; host reference: Python loop 0.21 s, SciPy CAREs 0.3 s)")
+
+
+@pytest.mark.parametrize(
+    "config, message",
+    [
+        ('{"buffer_episode": 1}', "['buffer_episode'] are not SweepConfig fields"),
+        ("[1]", "must be a JSON object"),
+        ('{"buffer_episodes": 0}', "buffer_episodes must be an integer >= 1"),
+    ],
+)
+def test_compile_profile_refuses_a_config_no_chunk_takes(
+    benchmark_script, monkeypatch, capsys, config, message
+):
+    compile_profile = benchmark_script("compile_profile")
+    argv = ["compile_profile.py", "--systems", "spring_mass", "--config", config]
+    monkeypatch.setattr("sys.argv", argv)
+    with pytest.raises(SystemExit) as raised:
+        compile_profile.main()
+    assert raised.value.code == 2 and message in capsys.readouterr().err
