@@ -474,6 +474,22 @@ def test_two_processes_split_the_chunks(tmp_path):
         np.testing.assert_array_equal(ours[key], ref[key], err_msg=key)
 
 
+def test_no_committed_sweep_has_a_return_that_is_not_a_number():
+    """A NaN return is no outcome (before commit 4912304 the spacecraft's box
+    allocation returned NaN on a third of its faults, and the summaries counted them
+    as ties): every committed sweep's returns are finite numbers."""
+    from pathlib import Path
+
+    results = Path(__file__).resolve().parent.parent / "results" / "sweeps"
+    checked = 0
+    for path in sorted(results.glob("**/arrays.npz")):
+        with np.load(path) as arrays:
+            for key in (k for k in arrays.files if k.startswith("returns_")):
+                assert np.isfinite(arrays[key]).all(), f"{path}: {key}"
+        checked += 1
+    assert checked >= 40
+
+
 def test_every_committed_sweep_has_the_fingerprint_its_settings_give_today():
     """The committed results are what today's code computes for their settings: a
     change that alters results must bump a version (and the sweeps be rerun), and a
