@@ -13,7 +13,8 @@
 # commit 4912304, in pinned workers), 2 h for PPO's and
 # 80 min for MPC's (1024 faults a cell there). Steps 6 and 7 (each fault with its own
 # states; the paper preset) take about 20 min and 15 min, steps 8 and 9 (5 and 10
-# forecast states) about 6 min each at commit 496cef1.
+# forecast states) about 6 min each at commit 496cef1, step 10 (the spacecraft with
+# its own states) 14 min and step 11 (the same design under noise) 16 min at 4912304.
 # `DRY=echo bash results/sweeps/rerun_strategies.sh` prints the commands instead. Not covered: the LQR pairs of rotation_scale_random,
 # whose folder also holds MPC sweeps (rerun them as its README says). `--system all`
 # in the older READMEs meant these four systems; it now includes the spacecraft.
