@@ -31,13 +31,11 @@ def describe(values: np.ndarray) -> dict:
 
 def policy_means(arrays: dict) -> tuple[dict, dict]:
     """``({policy: J (N,)}, {policy: diverged (N,)})`` from ``returns_<policy>: (N, E)``
-    and ``diverged_<policy>`` (False where a policy has no flag); a mean return that
-    is not a finite number counts as diverged."""
+    and ``diverged_<policy>`` (False where a policy has no flag)."""
     J = {k[8:]: arrays[k].mean(-1) for k in arrays if k.startswith("returns_")}
     J.pop("source_nominal", None)
     D = {
         name: np.asarray(arrays.get(f"diverged_{name}", np.zeros(len(J[name]), bool)))
-        | ~np.isfinite(J[name])
         for name in J
     }
     return J, D
