@@ -35,6 +35,10 @@ def test_reproduce_lqr_one_system(tmp_path):
     assert result["preset"] == "paper" and result["seed"] == 0
     table = (tmp_path / "lqr.md").read_text()
     assert "-51123.05" in table and "pi_lqr_on_Pt" in table
+    # The tables name the CPU and jax they were made with (the PPO cells depend on it).
+    machine = result["machine"]
+    assert machine["jax"] and machine["cpu_count"] >= 1
+    assert f"with jax {machine['jax']}." in table
 
 
 @pytest.mark.parametrize(

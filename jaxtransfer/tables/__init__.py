@@ -336,7 +336,12 @@ def reproduce(
         for variant, result in results.items():
             table = CLASSICAL[name] if variant is None else RL[variant]
             stem = name if variant is None else f"rl_{variant}"
-            result.update(commit=_io.git_commit(), command=command, wall_time_s=wall)
+            result.update(
+                commit=_io.git_commit(),
+                machine=_io.machine(),
+                command=command,
+                wall_time_s=wall,
+            )
             write_table(result, table.paper, out, stem, table.title)
             written.append(out / f"{stem}.md")
         if name == "rl" and plot:

@@ -54,12 +54,21 @@ def _ours(cell_: dict) -> str:
     return f"{cell_['mean']:.2f} ± {cell_['std']:.2f}"
 
 
+def _on(machine: dict | None) -> str:
+    """Where a table was made: the PPO cells depend on the CPU's float arithmetic
+    (docs/paper.md), so the header names it."""
+    if not machine:
+        return ""
+    return f", on {machine['processor'] or 'an unnamed CPU'} with jax {machine['jax']}"
+
+
 def markdown(result: dict, paper: dict, title: str) -> str:
     """The Markdown of one table: per row and system, ours beside the paper's value.
 
     Args:
         result: ``{"preset", "seed", "commit", "command", "systems": {system: {row:
-            cell}}}``, plus ``"seeds"`` and ``"budget_scale"`` for RL tables.
+            cell}}}``, plus ``"seeds"`` and ``"budget_scale"`` for RL tables and
+            optionally ``"machine"`` (``jaxtransfer._io.machine()``).
         paper: ``{system: {row: (mean, std)}}`` as printed; a system missing from it
             shows "–" for the paper's value.
         title: the heading.
@@ -80,7 +89,7 @@ def markdown(result: dict, paper: dict, title: str) -> str:
         f"# {title}",
         "",
         f"Preset `{result['preset']}`, seed {result['seed']}, commit "
-        f"{result.get('commit', 'unknown')}. {what}",
+        f"{result.get('commit', 'unknown')}{_on(result.get('machine'))}. {what}",
         "",
     ]
     missing = [s for s in systems if s not in paper]
