@@ -3,8 +3,9 @@ XLA compile, run.
 
 Issue 11's targets 2-3 (cold <= 15 s, warm <= 5 s) are bounded by what a process pays
 before it computes anything. Per system and ``--strategy`` (``none``: the plain
-sweep; ``all``: the default, with issue 12's strategies) of the LQR sweep, and per
-system for ``--controllers mpc`` (no strategies; ``system/mpc``), a fresh process with
+sweep; ``all``: the default, with issue 12's strategies) of the LQR sweep
+(``system/<strategy>``) and, with ``--controllers mpc``, of the MPC sweep
+(``system/mpc`` without strategies, ``system/mpc/<strategy>``), a fresh process with
 the persistent compilation cache off builds one chunk of ``--faults`` faults
 (``diagonal``; ``actuators`` for systems with actuator states, the spacecraft) the
 way ``run_sweep`` does and times apart:
@@ -23,7 +24,7 @@ It also records the StableHLO and optimised HLO sizes and the compiled program's
 
     python benchmarks/compile_profile.py --out results/benchmarks/compile_profile.json
     python benchmarks/compile_profile.py --controllers mpc --systems spacecraft \
-        --faults 2 --out results/benchmarks/compile_profile_mpc_spacecraft.json
+        --faults 2 --strategies none --out results/benchmarks/compile_profile_mpc_spacecraft.json
 
 ``--config`` sets other :class:`~jaxtransfer.experiments.SweepConfig` fields of every
 chunk (run_all.sh profiles each strategy alone with a one-episode buffer and five
@@ -130,12 +131,15 @@ def _check_config(parser: argparse.ArgumentParser, args) -> None:
     unknown = sorted(set(args.config) - set(field_defaults()))
     if unknown:
         parser.error(f"--config: {unknown} are not SweepConfig fields")
-    for system in args.systems:
-        for strategy in args.strategies:
-            try:
-                chunk_config(system, "lqr", strategy, args.faults, **args.config)
-            except (TypeError, ValueError) as error:
-                parser.error(f"--config: {error}")
+    for controller_name in args.controllers:
+        for system in args.systems:
+            for strategy in args.strategies:
+                try:
+                    chunk_config(
+                        system, controller_name, strategy, args.faults, **args.config
+                    )
+                except (TypeError, ValueError) as error:
+                    parser.error(f"--config: {error}")
 
 
 def main():
@@ -145,7 +149,7 @@ def main():
         "--controllers", nargs="+", choices=["lqr", "mpc"], default=["lqr"]
     )
     parser.add_argument(
-        "--strategies", nargs="+", default=["none", "all"], help="of the LQR sweep"
+        "--strategies", nargs="+", default=["none", "all"], help="of every controller"
     )
     parser.add_argument("--faults", type=int, default=256, help="faults of the chunk")
     parser.add_argument("--timeout", type=float, default=1800.0, help="s per process")
@@ -175,7 +179,7 @@ def main():
     cells = [
         (controller_name, strategy)
         for controller_name in args.controllers
-        for strategy in (args.strategies if controller_name == "lqr" else ["none"])
+        for strategy in args.strategies
     ]
     for controller_name, strategy in cells:
         for system in args.systems:
@@ -190,7 +194,9 @@ def main():
                 )
             except (RuntimeError, subprocess.TimeoutExpired) as error:
                 row = {"error": str(error).strip().splitlines()[-1]}
-            name = strategy if controller_name == "lqr" else controller_name
+            name = {"lqr": strategy, "mpc": "mpc"}[controller_name]
+            if controller_name == "mpc" and strategy != "none":
+                name = f"mpc/{strategy}"
             result["profiles"][f"{system}/{name}"] = row
             print(f"{system}/{name}: {row}", file=sys.stderr, flush=True)
     finish(result)

@@ -105,3 +105,16 @@ def test_compile_profile_refuses_a_config_no_chunk_takes(
     with pytest.raises(SystemExit) as raised:
         compile_profile.main()
     assert raised.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_compile_profile_refuses_a_strategy_the_controller_lacks(
+    benchmark_script, monkeypatch, capsys
+):
+    compile_profile = benchmark_script("compile_profile")
+    argv = ["compile_profile.py", "--systems", "spring_mass", "--controllers", "mpc"]
+    monkeypatch.setattr("sys.argv", [*argv, "--strategies", "none", "refined"])
+    with pytest.raises(SystemExit) as raised:
+        compile_profile.main()
+    error = capsys.readouterr().err
+    assert raised.value.code == 2
+    assert "strategy 'refined' is not defined for the mpc controller" in error

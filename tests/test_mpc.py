@@ -423,12 +423,13 @@ def table_ib_rows(system: str, jacobians: str) -> dict:
 # |ours - paper| allowed per system in the paper-exact mode: the targets are
 # 1 % (temperature, spring), 0.5 (pendulum) and the paper's std (cartpole); temperature
 # and cartpole are held tighter. `jaxtransfer reproduce --tables mpc`
-# (results/paper/mpc.md) prints 8 of the 12 cells to the paper's digits and
+# (results/paper/mpc.md) prints 7 of the 12 cells to the paper's digits and
 # temperature pi_s 0.01 below (-36478.05, 2e-7, as with exact Jacobians); temperature
 # pi_mpc is 0.1 % off (-1139.60 vs -1138.50), spring pi_s 0.03 % (-208.85 vs -208.92)
-# and spring pi_mpc 0.5 % (-2.834 vs -2.82). The overwritten derivative makes the
-# planner amplify float32 round-off: this test's one-vmap evaluation differs from the
-# table's in the last digits (pendulum pi_s by up to ~0.2).
+# and spring pi_mpc 0.5 % (-2.834 vs -2.82); pendulum pi_s is -23.13 vs -23.53. The
+# overwritten derivative makes the planner amplify float32 round-off: this test's
+# one-vmap evaluation differs from the table's in the last digits, and round-off-level
+# code changes moved pendulum pi_s by 0.4 (docs/paper.md).
 PAPER_EXACT_TOLERANCE = {
     "temperature": lambda paper: 0.005 * abs(paper),
     "spring_mass": lambda paper: 0.01 * abs(paper),
