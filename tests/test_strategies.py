@@ -488,13 +488,20 @@ def test_buffer_steps_keep_the_first_transitions_and_fit_from_them():
     np.testing.assert_allclose(short.B_t_hat, B_hat, rtol=1e-6, atol=1e-6)
 
 
-def test_tune_gate_refuses_a_folder_without_sweeps(tmp_path, capsys):
+@pytest.mark.parametrize("controller", ["lqr", "mpc"])
+def test_tune_gate_refuses_a_folder_without_the_controllers_sweeps(
+    tmp_path, capsys, controller
+):
     from jaxtransfer.experiments import tune_gate
 
+    other = {"lqr": "mpc", "mpc": "lqr"}[controller]
+    (tmp_path / "spring_mass" / other).mkdir(parents=True)
+    (tmp_path / "spring_mass" / other / "arrays.npz").write_bytes(b"")
     with pytest.raises(SystemExit) as exit_:
-        tune_gate.main([str(tmp_path)])
+        tune_gate.main([str(tmp_path), "--controller", controller])
     assert exit_.value.code == 2
-    assert "no **/lqr/arrays.npz under" in capsys.readouterr().err.splitlines()[-1]
+    error = capsys.readouterr().err.splitlines()[-1]
+    assert f"no **/{controller}/arrays.npz under" in error
     assert not (tmp_path / "tuning.json").exists()
 
 

@@ -193,3 +193,17 @@ sweep "${SPACECRAFT[@]}" --controller lqr --faults 1024 \
 # docs/safety.md recommends there).
 tuned_cells $S/gate_tuning_noisy_per_fault $S/safe_adaptation_noisy_per_fault \
     --preset noisy --states-per-fault true --fit-rcond gcv  # 16 min at commit 836db9e
+# 12. MPC with each fault's own states: the seed-1 tuning sweep on the rotations (a
+# one-episode buffer, 1024 faults a cell as in step 5), its gate tuned on the MPC
+# sweeps alone, and the seed-0 evaluation under it.
+MPC=(--system $TWO --controller mpc --faults 1024 --buffer-episodes 1 \
+    --family rotation_scale_random --chunk-size 128 --states-per-fault true)
+sweep "${MPC[@]}" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
+    --out $S/gate_tuning_mpc_per_fault/rotation_scale_random_buffer1
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc \
+    $S/gate_tuning_mpc_per_fault
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc --predictive \
+    $S/gate_tuning_mpc_per_fault
+# shellcheck disable=SC2046  # the gate's options
+sweep "${MPC[@]}" $(gate $S/gate_tuning_mpc_per_fault/tuning.json) \
+    --out $S/safe_adaptation_mpc_per_fault/rotation_scale_random
