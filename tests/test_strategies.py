@@ -11,7 +11,7 @@ import pytest
 import jaxtransfer
 from jaxtransfer import metrics
 from jaxtransfer.control import linear_feedback
-from jaxtransfer.experiments import strategies
+from jaxtransfer.experiments import gate, strategies
 from jaxtransfer.faults import Fault
 from jaxtransfer.rollout import episode_return
 from jaxtransfer.systems.base import vector_field
@@ -152,11 +152,9 @@ def test_candidates_sharing_a_policy_forecast_as_each_alone():
     K = jaxtransfer.lqr(A, B, env.Q, 1.0)[0]
     executed = strategies.make_executed_policy(linear_feedback, env.action_limit)
     candidates = {
-        "source": strategies.Candidate(linear_feedback, K),
-        "ce": strategies.Candidate(linear_feedback, 1.3 * K),
-        "executed": strategies.Candidate(
-            executed, (K, Transform(S=0.1 * K, M=jnp.eye(1)))
-        ),
+        "source": gate.Candidate(linear_feedback, K),
+        "ce": gate.Candidate(linear_feedback, 1.3 * K),
+        "executed": gate.Candidate(executed, (K, Transform(S=0.1 * K, M=jnp.eye(1)))),
     }
     rng = np.random.default_rng(4)
     models = Fault(
@@ -164,14 +162,14 @@ def test_candidates_sharing_a_policy_forecast_as_each_alone():
         F_B=jnp.asarray(np.eye(2) + 0.1 * rng.standard_normal((3, 2, 2)), jnp.float32),
     )
     x0s = jaxtransfer.initial_states(env, 4, seed=1)
-    together = jax.jit(
-        lambda m: strategies.forecast_candidates(env, candidates, m, x0s)
-    )(models)
+    together = jax.jit(lambda m: gate.forecast_candidates(env, candidates, m, x0s))(
+        models
+    )
     assert set(together) == set(candidates)
     for name, c in candidates.items():
-        alone = jax.jit(
-            lambda m, c=c: strategies.forecast(env, c.policy, c.params, m, x0s)
-        )(models)
+        alone = jax.jit(lambda m, c=c: gate.forecast(env, c.policy, c.params, m, x0s))(
+            models
+        )
         np.testing.assert_allclose(together[name].returns, alone.returns, rtol=1e-5)
         np.testing.assert_allclose(together[name].draws, alone.draws, rtol=1e-5)
     assert not np.allclose(together["source"].returns, together["ce"].returns)
@@ -200,7 +198,7 @@ def test_refinement_does_not_lower_the_model_return():
 
 def test_bootstrap_weights_resample_the_valid_transitions():
     valid = jnp.array([[True, True, False], [True, False, False]])
-    weights = strategies.bootstrap_weights(jax.random.key(0), valid, 50)
+    weights = gate.bootstrap_weights(jax.random.key(0), valid, 50)
     assert weights.shape == (50, 2, 3)
     np.testing.assert_array_equal(weights.sum((1, 2)), np.full(50, 3.0))
     assert float(weights[:, ~valid].sum()) == 0.0
@@ -210,24 +208,24 @@ def test_the_gate_keeps_pi_s_unless_a_lower_bound_clears_the_tolerance():
     def forecasts(means, spread):
         rng = np.random.default_rng(0)
         draws = np.asarray(means)[:, None] + spread * rng.normal(size=(len(means), 16))
-        return strategies.Forecast(
+        return gate.Forecast(
             returns=jnp.repeat(jnp.asarray(means, jnp.float32)[:, None], 4, 1),
             draws=jnp.asarray(draws, jnp.float32),
         )
 
-    source = strategies.Forecast(
+    source = gate.Forecast(
         returns=jnp.full(4, -10.0, jnp.float32), draws=jnp.full(16, -10.0, jnp.float32)
     )
     tol = metrics.tolerance
     # Candidate 1 gains the most but is uncertain; candidate 0 is a sure gain.
-    choice = strategies.select(forecasts([-5.0, -2.0], 0.1), source, 2.0, tol)
+    choice = gate.select(forecasts([-5.0, -2.0], 0.1), source, 2.0, tol)
     assert int(choice) == 1
-    choice = strategies.select(
+    choice = gate.select(
         forecasts([-5.0, -2.0], np.array([[0.1], [10.0]])), source, 2.0, tol
     )
     assert int(choice) == 0
     # Nothing beats pi_s by the tolerance (0.11 at J_s = -10): keep it.
-    choice = strategies.select(forecasts([-9.95, -10.2], 0.01), source, 2.0, tol)
+    choice = gate.select(forecasts([-9.95, -10.2], 0.01), source, 2.0, tol)
     assert int(choice) == -1
 
 
@@ -253,24 +251,22 @@ def test_the_offline_gate_is_the_sweeps_gate(margin, episodes):
     broken = np.arange(8)  # a non-finite model's forecasts: never chosen
     arrays["forecast_executed_returns"][broken] = np.nan
 
-    def gate(i, arrays=arrays):
-        candidates = strategies.Forecast(
+    def online(i, arrays=arrays):
+        candidates = gate.Forecast(
             returns=jnp.stack([arrays[f"forecast_{c}_returns"][i] for c in names[1:]]),
             draws=jnp.stack([arrays[f"forecast_{c}_draws"][i] for c in names[1:]]),
         )
-        source = strategies.Forecast(
+        source = gate.Forecast(
             returns=arrays["forecast_source_returns"][i],
             draws=arrays["forecast_source_draws"][i],
         )
-        return int(
-            strategies.select(candidates, source, margin, metrics.tolerance, episodes)
-        )
+        return int(gate.select(candidates, source, margin, metrics.tolerance, episodes))
 
-    expected = [gate(i) for i in range(N)]
+    expected = [online(i) for i in range(N)]
     assert len(set(expected)) > 1  # the margin decides on some faults
     # On the broken faults the others compete as if executed forecast a disaster.
     hopeless = arrays | {"forecast_executed_returns": np.full((N, K), -1e9)}
-    assert [expected[i] for i in broken] == [gate(i, hopeless) for i in broken]
+    assert [expected[i] for i in broken] == [online(i, hopeless) for i in broken]
     np.testing.assert_array_equal(
         safety.regate(arrays, margin, episodes=episodes), expected
     )

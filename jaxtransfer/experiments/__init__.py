@@ -4,8 +4,9 @@
 - one module per controller (:mod:`~jaxtransfer.experiments.lqr`, ``mpc``, ``ppo``),
   each a ``context`` plus a ``per_fault`` (an :class:`~jaxtransfer.experiments.base.
   Experiment`), registered below;
-- :mod:`~jaxtransfer.experiments.strategies`: the safe-adaptation strategies, their
-  forecast and the gate; :mod:`~jaxtransfer.experiments.candidates`: which of them a
+- :mod:`~jaxtransfer.experiments.strategies`: the safe-adaptation strategies;
+  :mod:`~jaxtransfer.experiments.gate`: their forecast and the gate of ``selected``;
+  :mod:`~jaxtransfer.experiments.candidates`: which of them a
   sweep runs and their candidates from what a controller has (LQR, MPC and PPO);
 - :mod:`~jaxtransfer.experiments.runner`: the resumable sweep (chunks, fingerprint,
   progress, devices, hosts); :mod:`~jaxtransfer.experiments.summary`: its summary;

@@ -12,16 +12,14 @@ import jax
 
 from jaxtransfer.env import Env
 from jaxtransfer.experiments.adaptation import Adaptation, SourceModel
+from jaxtransfer.experiments.gate import Candidate, GateSettings, run_strategies
 from jaxtransfer.experiments.strategies import (
     STREAMS,
     Allocation,
-    Candidate,
-    GateSettings,
     make_allocation_policy,
     make_executed_policy,
     make_nonlinear_policy,
     refine_transform,
-    run_strategies,
     structured_estimate,
 )
 from jaxtransfer.faults import Fault
@@ -73,7 +71,7 @@ def classical_realised(returns: jax.Array, diverged: jax.Array) -> dict:
 
 
 def gate_settings(env: Env, config) -> GateSettings:
-    """The :class:`~jaxtransfer.experiments.strategies.GateSettings` of a sweep's
+    """The :class:`~jaxtransfer.experiments.gate.GateSettings` of a sweep's
     config on ``env``."""
     system = env.system
     return GateSettings(
@@ -107,7 +105,7 @@ def evaluate(
     clip: bool = True,
 ) -> dict:
     """The chosen strategies of one fault (``vmap`` it; see
-    :func:`~jaxtransfer.experiments.strategies.run_strategies` for what it returns).
+    :func:`~jaxtransfer.experiments.gate.run_strategies` for what it returns).
 
     Args:
         context: the sweep's ``x0s: (E, n)``, ``x0s_buffer`` and ``x0s_forecast``.

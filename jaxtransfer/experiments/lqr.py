@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from jaxtransfer.control import linear_feedback, lqr
 from jaxtransfer.control.lqr import lqr_stabilising
 from jaxtransfer.env import Env
-from jaxtransfer.experiments import candidates, safety, strategies
+from jaxtransfer.experiments import candidates, gate, safety, strategies
 from jaxtransfer.experiments.adaptation import (
     adapt,
     dither_keys,
@@ -56,9 +56,7 @@ def context(env: Env, config, folder: Path | None) -> dict:
         x0s_buffer[: config.source_episodes],
         noise_keys(env, config.seed, "source", config.source_episodes),
     )
-    x0s_forecast = strategies.forecast_states(
-        env, config.forecast_episodes, config.seed
-    )
+    x0s_forecast = gate.forecast_states(env, config.forecast_episodes, config.seed)
     return {
         "K_s": K_s,
         "x0s": x0s,
@@ -115,7 +113,7 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
     }
     if candidates.chosen(config):
         realised = candidates.classical_realised(returns, hit_bound)
-        ce = strategies.Candidate(linear_feedback, K_design[1], realised["ce"])
+        ce = gate.Candidate(linear_feedback, K_design[1], realised["ce"])
         out |= candidates.evaluate(
             env,
             config,

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from jaxtransfer.control.mpc import cost_matrix, make_mpc_policy, mpc_config, mpc_model
 from jaxtransfer.env import Env
-from jaxtransfer.experiments import candidates, safety, strategies
+from jaxtransfer.experiments import candidates, gate, safety
 from jaxtransfer.experiments.adaptation import (
     adapt,
     dither_keys,
@@ -57,9 +57,7 @@ def context(env: Env, config, folder: Path | None) -> dict:
     x0s, x0s_buffer = start_states(env, config)
     C = cost_matrix(env)
     source = _source_model(env, config, C, x0s_buffer[: config.source_episodes])
-    x0s_forecast = strategies.forecast_states(
-        env, config.forecast_episodes, config.seed
-    )
+    x0s_forecast = gate.forecast_states(env, config.forecast_episodes, config.seed)
     return {
         "x0s": x0s,
         "x0s_buffer": x0s_buffer,
@@ -117,7 +115,7 @@ def per_fault(env: Env, config, context: dict, fault: Fault, index: jax.Array) -
     }
     if candidates.chosen(config):
         realised = candidates.classical_realised(returns, hit_bound)
-        ce = strategies.Candidate(policy, models[4], realised["ce"])
+        ce = gate.Candidate(policy, models[4], realised["ce"])
         out |= candidates.evaluate(
             env,
             config,

@@ -29,7 +29,7 @@ import numpy as np
 from jaxtransfer import _io, metrics
 from jaxtransfer.control import linear_feedback, lqr
 from jaxtransfer.env import Env
-from jaxtransfer.experiments import candidates, progress, safety, strategies
+from jaxtransfer.experiments import candidates, gate, progress, safety
 from jaxtransfer.experiments.adaptation import adapt, source_model, start_states
 from jaxtransfer.experiments.base import Experiment
 from jaxtransfer.experiments.config import RESULTS_VERSION
@@ -116,7 +116,7 @@ def make_context(env: Env, config, params: PolicyParams) -> dict:
         "params": params,
         "x0s": x0s,
         "x0s_buffer": x0s_buffer,
-        "x0s_forecast": strategies.forecast_states(
+        "x0s_forecast": gate.forecast_states(
             env, config.forecast_episodes, config.seed
         ),
         "key": seed_keys(config.seed, 2, config.source_seeds),
@@ -338,8 +338,8 @@ def summary(arrays: dict) -> dict:
         }
     if "returns_refined" in arrays:
         entries["steps_to_match_refined"] = steps_to_match_refined(arrays)
-    gate = safety.report(arrays)
-    return {"fine_tuning": entries} | ({"strategies": gate} if gate else {})
+    gated = safety.report(arrays)
+    return {"fine_tuning": entries} | ({"strategies": gated} if gated else {})
 
 
 def steps_to_match_refined(arrays: dict) -> dict:

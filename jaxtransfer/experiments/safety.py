@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from jaxtransfer import metrics
-from jaxtransfer.experiments.strategies import CANDIDATES, sampling_factor
+from jaxtransfer.experiments.gate import sampling_factor
+from jaxtransfer.experiments.strategies import CANDIDATES
 
 ARRAY_NAMES = {"plain": "transfer_identified", "ce": "certainty_equivalent"}
 """The arrays of the candidates the experiments already evaluate under other names."""
@@ -42,7 +43,7 @@ def regate(
     arrays: dict, margin: float, min_rank: int = 0, episodes: int = 0
 ) -> np.ndarray:
     """The gate's choice per fault for ``margin`` (``-1``: keep ``pi_s``), as the
-    sweep's gate computes it (:func:`~jaxtransfer.experiments.strategies.select`),
+    sweep's gate computes it (:func:`~jaxtransfer.experiments.gate.select`),
     keeping ``pi_s`` below ``min_rank``; ``episodes > 0``: the predictive gate's
     spread, over that many evaluation episodes."""
     names = candidates_in(arrays)
