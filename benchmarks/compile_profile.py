@@ -24,7 +24,8 @@ It also records the StableHLO and optimised HLO sizes and the compiled program's
 
     python benchmarks/compile_profile.py --out results/benchmarks/compile_profile.json
     python benchmarks/compile_profile.py --controllers mpc --systems spacecraft \
-        --faults 2 --strategies none --out results/benchmarks/compile_profile_mpc_spacecraft.json
+        --faults 2 --strategies none \
+        --out results/benchmarks/compile_profile_mpc_spacecraft.json
 
 ``--config`` sets other :class:`~jaxtransfer.experiments.SweepConfig` fields of every
 chunk (run_all.sh profiles each strategy alone with a one-episode buffer and five
@@ -122,6 +123,14 @@ def profile(
     return figure(wall, load_start, load(), **timings)
 
 
+def profile_name(controller_name: str, strategy: str) -> str:
+    """A profile's name after its system: the strategy for LQR; ``mpc`` without
+    strategies, else ``mpc/<strategy>``."""
+    if controller_name == "lqr":
+        return strategy
+    return controller_name if strategy == "none" else f"{controller_name}/{strategy}"
+
+
 def _check_config(parser: argparse.ArgumentParser, args) -> None:
     """Refuse a ``--config`` that no chunk could take, before any child starts."""
     from jaxtransfer.experiments.config import field_defaults
@@ -194,9 +203,7 @@ def main():
                 )
             except (RuntimeError, subprocess.TimeoutExpired) as error:
                 row = {"error": str(error).strip().splitlines()[-1]}
-            name = {"lqr": strategy, "mpc": "mpc"}[controller_name]
-            if controller_name == "mpc" and strategy != "none":
-                name = f"mpc/{strategy}"
+            name = profile_name(controller_name, strategy)
             result["profiles"][f"{system}/{name}"] = row
             print(f"{system}/{name}: {row}", file=sys.stderr, flush=True)
     finish(result)

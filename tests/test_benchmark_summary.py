@@ -118,3 +118,9 @@ def test_compile_profile_refuses_a_strategy_the_controller_lacks(
     error = capsys.readouterr().err
     assert raised.value.code == 2
     assert "strategy 'refined' is not defined for the mpc controller" in error
+
+
+def test_compile_profile_names_mpc_profiles_apart_from_lqr_ones(benchmark_script):
+    name = benchmark_script("compile_profile").profile_name
+    assert [name("lqr", "none"), name("lqr", "all")] == ["none", "all"]
+    assert [name("mpc", "none"), name("mpc", "all")] == ["mpc", "mpc/all"]
