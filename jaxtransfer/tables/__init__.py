@@ -318,6 +318,7 @@ def reproduce(
         if tasks.settings(system).paper_fault is None:
             raise ValueError(f"system {system!r} has no paper fault to reproduce")
     written = []
+    made_at = {"commit": _io.git_commit(), "machine": _io.machine()}
     for name in tables:
         start = time.perf_counter()
         if progress is not None:
@@ -336,12 +337,7 @@ def reproduce(
         for variant, result in results.items():
             table = CLASSICAL[name] if variant is None else RL[variant]
             stem = name if variant is None else f"rl_{variant}"
-            result.update(
-                commit=_io.git_commit(),
-                machine=_io.machine(),
-                command=command,
-                wall_time_s=wall,
-            )
+            result.update(made_at, command=command, wall_time_s=wall)
             write_table(result, table.paper, out, stem, table.title)
             written.append(out / f"{stem}.md")
         if name == "rl" and plot:
