@@ -28,7 +28,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, finish, load, provenance  # noqa: E402
 
-DEFAULT_BATCH = {"spring_mass": 5000, "pendulum": 5000, "spacecraft": 1000}
+DEFAULT_BATCH = {
+    "temperature": 5000,
+    "spring_mass": 5000,
+    "pendulum": 5000,
+    "cartpole": 1000,
+    "spacecraft": 1000,
+}
 SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 

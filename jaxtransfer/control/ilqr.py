@@ -24,7 +24,11 @@ there instead of batching the solver: XLA's loops then run over the batch, whose
 entries are contiguous, not over tiny matrices, and the small solves are unrolled
 Cholesky on the entries, not one LAPACK call per matrix. The scans that step the
 model carry the state by components, so that XLA does not fuse every component's
-step into one loop per output entry.
+step into one loop per output entry. For the same reason the Riccati pass's ``V F``,
+``Q`` and ``q`` and the forward pass's feedback are each one reduce
+(:func:`_kept_sum`), computed once, rather than sums of products that XLA:CPU would
+recompute inside every consumer (``benchmarks/mpc_plan.py``; docs/benchmarks.md,
+target 5).
 """
 
 import dataclasses
@@ -95,6 +99,22 @@ def _mm(A: jax.Array, B: jax.Array) -> jax.Array:
     """``A @ B`` for ``A: (p, q, ...)``, ``B: (q, r, ...)`` -> ``(p, r, ...)``."""
     terms = [A[:, k][:, None] * B[k][None] for k in range(A.shape[1])]
     return functools.reduce(jnp.add, terms)
+
+
+def _kept_sum(terms: jax.Array, axes: tuple[int, ...]) -> jax.Array:
+    """``terms`` summed over ``axes`` as one reduce, which XLA:CPU computes once into
+    a buffer: a sum of products by unrolled adds is fused into every consumer instead,
+    and recomputed there for each entry the consumer reads (a Riccati stage reads
+    each entry of ``Q`` from every entry of ``V``). The reduction adds as ``a - (-b)``,
+    exactly ``a + b``, which keeps it off YNNPACK's reduce, several times slower on
+    these short axes."""
+    zero = np.zeros((), terms.dtype)
+    return jax.lax.reduce(terms, zero, lambda a, b: a - (-b), axes)
+
+
+def _mm_kept(A: jax.Array, B: jax.Array) -> jax.Array:
+    """:func:`_mm`, kept (:func:`_kept_sum`)."""
+    return _kept_sum(A[:, :, None] * B[None], (1,))
 
 
 def _t(M: jax.Array) -> jax.Array:
@@ -272,8 +292,13 @@ def _backward(C, F, z, u, limit):
         V, v = carry
         F_t, tau_t, u_t = inputs
         F_T = _t(F_t)
-        Q = C + _mm(_mm(F_T, V), F_t)
-        q = _mv(C, tau_t) + _mv(F_T, v)
+        VF = _mm_kept(V, F_t)
+        Q_terms = jnp.concatenate(
+            [jnp.broadcast_to(C, Q_shape)[:, None], F_T[:, :, None] * VF[None]], 1
+        )
+        Q = _kept_sum(Q_terms, (1,))
+        q_terms = jnp.concatenate([C * tau_t[None], F_T * v[None]], 1)
+        q = _kept_sum(q_terms, (1,))
         Q_xx, Q_xu, Q_ux, Q_uu = Q[:nz, :nz], Q[:nz, nz:], Q[nz:, :nz], Q[nz:, nz:]
         q_x, q_u = q[:nz], q[nz:]
         k, free = box_qp(Q_uu, q_u, -limit - u_t, limit - u_t)
@@ -284,6 +309,7 @@ def _backward(C, F, z, u, limit):
         return (V, v), (K, k)
 
     batch = z.shape[2:]
+    Q_shape = C.shape[:2] + batch
     init = (jnp.zeros((nz, nz) + batch, z.dtype), jnp.zeros((nz,) + batch, z.dtype))
     _, (K, k) = jax.lax.scan(stage, init, (F, tau, u), reverse=True)
     return K, k
@@ -295,9 +321,8 @@ def _forward(model, params, C, z0, z, u, K, k, alpha, limit):
 
     def control(zs_new, z_t, u_t, K_t, k_t):
         dz = [z_i - z_t[i] for i, z_i in enumerate(zs_new)]
-        feedback = functools.reduce(
-            jnp.add, [K_t[:, j] * d[None] for j, d in enumerate(dz)]
-        )
+        products = jnp.stack([K_t[:, j] * d[None] for j, d in enumerate(dz)], 1)
+        feedback = _kept_sum(products, (1,))
         return jnp.clip(u_t + alpha * k_t + feedback, -limit, limit)
 
     def body(zs_new, inputs):
