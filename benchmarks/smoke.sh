@@ -22,6 +22,7 @@ $PY benchmarks/lqr_sweep.py --faults 64 --systems temperature,spring_mass --work
 $PY benchmarks/compile_profile.py --systems temperature --strategies none --faults 8 \
     --out $OUT/compile_profile.json
 $PY benchmarks/mpc_numpy.py --faults 4 --loop-faults 1 --repeats 1 --out $OUT/mpc_numpy.json
+$PY benchmarks/mpc_profile.py --systems temperature --batch 4 --repeats 1 --out $OUT/mpc_profile.json
 $PY benchmarks/mpc_throughput.py --faults 4 --numpy-faults 1 --repeats 1 \
     --out $OUT/mpc_throughput.json
 $PY benchmarks/ppo_throughput.py --seeds 1 --budget-scale 0.02 --repeats 1 \
