@@ -106,8 +106,8 @@ def _kept_sum(terms: jax.Array, axes: tuple[int, ...]) -> jax.Array:
     a buffer: a sum of products by unrolled adds is fused into every consumer instead,
     and recomputed there for each entry the consumer reads (a Riccati stage reads
     each entry of ``Q`` from every entry of ``V``). The reduction adds as ``a - (-b)``,
-    exactly ``a + b``, which keeps it off YNNPACK's reduce, several times slower on
-    these short axes."""
+    exactly ``a + b``, which keeps it off YNNPACK's reduce, slower on these short
+    axes."""
     zero = np.zeros((), terms.dtype)
     return jax.lax.reduce(terms, zero, lambda a, b: a - (-b), axes)
 
@@ -285,17 +285,16 @@ def _backward(C, F, z, u, limit):
     the last stage. The cost is expanded about the plan (``q_t = C tau_t``), so ``k``
     is the change of ``u``, boxed to ``[-limit - u, limit - u]``.
     """
-    nz = z.shape[1]
+    nz, batch = z.shape[1], z.shape[2:]
     tau = jnp.concatenate([z, u], 1)
+    C_batch = jnp.broadcast_to(C, C.shape[:2] + batch)
 
     def stage(carry, inputs):
         V, v = carry
         F_t, tau_t, u_t = inputs
         F_T = _t(F_t)
         VF = _mm_kept(V, F_t)
-        Q_terms = jnp.concatenate(
-            [jnp.broadcast_to(C, Q_shape)[:, None], F_T[:, :, None] * VF[None]], 1
-        )
+        Q_terms = jnp.concatenate([C_batch[:, None], F_T[:, :, None] * VF[None]], 1)
         Q = _kept_sum(Q_terms, (1,))
         q_terms = jnp.concatenate([C * tau_t[None], F_T * v[None]], 1)
         q = _kept_sum(q_terms, (1,))
@@ -308,8 +307,6 @@ def _backward(C, F, z, u, limit):
         v = q_x + _mv(Q_xu, k) + _mv(K_T, q_u) + _mv(_mm(K_T, Q_uu), k)
         return (V, v), (K, k)
 
-    batch = z.shape[2:]
-    Q_shape = C.shape[:2] + batch
     init = (jnp.zeros((nz, nz) + batch, z.dtype), jnp.zeros((nz,) + batch, z.dtype))
     _, (K, k) = jax.lax.scan(stage, init, (F, tau, u), reverse=True)
     return K, k
