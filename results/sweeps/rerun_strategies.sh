@@ -195,9 +195,9 @@ tuned_cells $S/gate_tuning_noisy_per_fault $S/safe_adaptation_noisy_per_fault \
     --preset noisy --states-per-fault true --fit-rcond gcv  # 16 min at commit 836db9e
 # 12. MPC with each fault's own states: the seed-1 tuning sweep on the rotations (a
 # one-episode buffer, 1024 faults a cell as in step 5), its gate tuned on the MPC
-# sweeps alone, and the seed-0 evaluation under it. Each sweep takes about 2 h at
-# commit 251558c (the spring 25 min beside the test suite, the pendulum's chunks of 128
-# faults about 10 min each, the first 17 min).
+# sweeps alone, and the seed-0 evaluation under it. Each sweep took about 1.7 h before
+# the iLQR's kept sums (fb4e67d): 5990 s at 251558c and 6538 s at f0231b2, beside
+# other work (the pendulum's chunks of 128 faults about 10 min each).
 MPC=(--system $TWO --controller mpc --faults 1024 --buffer-episodes 1 \
     --family rotation_scale_random --chunk-size 128 --states-per-fault true)
 sweep "${MPC[@]}" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
