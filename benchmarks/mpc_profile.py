@@ -4,7 +4,7 @@ Per system, jits ``vmap(plan)`` over ``--batch`` diagonal faults of the preset (
 ``mpc_numpy.py``'s ``pi_mpc`` plans: the model of each fault, its evaluation start
 state), times ``--repeats`` warm calls, then traces one more call with
 ``jax.profiler`` and sums the duration of every executed thunk by name. The top
-thunks are reported with their call counts and their share of the traced call. A
+thunks are reported with their milliseconds and their share of the traced call. A
 ``while.N`` thunk is a scan (the Riccati pass, the forward trials, the model
 rollout); a fusion inside it is also listed on its own, so shares overlap. The names
 are the compiled module's (``--hlo`` writes it beside the JSON, to read a fusion's
@@ -27,7 +27,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import finish, load, provenance  # noqa: E402
 
-SYSTEMS = ("temperature", "spring_mass", "pendulum", "cartpole")
+SYSTEMS = ("temperature", "spring_mass", "pendulum", "cartpole", "spacecraft")
 
 
 def thunk_times(trace_dir: str) -> collections.Counter:
@@ -50,9 +50,7 @@ def profile(system, preset, batch, repeats, top, hlo_path) -> dict:
     from jaxtransfer.control.mpc import mpc_model, plan
     from jaxtransfer.env import reset
 
-    env, config, faults, x0s, _, _ = mpc_throughput.batched_mpc(
-        system, preset, batch, 0
-    )
+    env, config, faults, x0s = mpc_throughput.mpc_inputs(system, preset, batch, 0)
 
     def one_plan(fault, x0):
         return plan(env, mpc_model(env, fault), reset(env, x0), config).u
@@ -95,7 +93,9 @@ def profile(system, preset, batch, repeats, top, hlo_path) -> dict:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--systems", nargs="+", default=list(SYSTEMS))
+    parser.add_argument(
+        "--systems", nargs="+", default=list(SYSTEMS[:4]), choices=SYSTEMS
+    )
     parser.add_argument("--preset", default="paper", choices=("paper", "clean"))
     parser.add_argument("--batch", type=int, default=4096)
     parser.add_argument("--repeats", type=int, default=5)
@@ -105,9 +105,9 @@ def main():
         "--out", type=Path, default=Path("results/benchmarks/mpc_profile.json")
     )
     args = parser.parse_args()
-    unknown = sorted(set(args.systems) - set(SYSTEMS) - {"spacecraft"})
-    if unknown:
-        parser.error(f"unknown systems {unknown}")
+    for name in ("batch", "repeats", "top"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     result = provenance() | {"preset": args.preset, "systems": {}}
     for system in args.systems:
         hlo = args.out.with_name(f"{args.out.stem}_{system}.hlo") if args.hlo else None

@@ -257,12 +257,17 @@ class BatchedMPC(NamedTuple):
     compile_s: float
 
 
+def mpc_inputs(name, preset, num_faults, seed):
+    """``(env, config, faults, x0s)``: ``name``'s env and MPC settings, ``num_faults``
+    diagonal faults of ``seed`` and one evaluation start state each."""
+    env = make(name, preset)
+    faults = fault_families.sample("diagonal", env.system.state_dim, num_faults, seed)
+    return env, mpc_config(env), faults, initial_states(env, num_faults, seed)
+
+
 def batched_mpc(name, preset, num_faults, seed) -> BatchedMPC:
     """:class:`BatchedMPC` of ``name`` on ``num_faults`` diagonal faults of ``seed``."""
-    env = make(name, preset)
-    config = mpc_config(env)
-    faults = fault_families.sample("diagonal", env.system.state_dim, num_faults, seed)
-    x0s = initial_states(env, num_faults, seed)
+    env, config, faults, x0s = mpc_inputs(name, preset, num_faults, seed)
 
     def episode_return(fault, x0):
         return mpc_returns(env, fault, fault, x0[None], config=config)[0]

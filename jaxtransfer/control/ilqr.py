@@ -112,11 +112,6 @@ def _kept_sum(terms: jax.Array, axes: tuple[int, ...]) -> jax.Array:
     return jax.lax.reduce(terms, zero, lambda a, b: a - (-b), axes)
 
 
-def _mm_kept(A: jax.Array, B: jax.Array) -> jax.Array:
-    """:func:`_mm`, kept (:func:`_kept_sum`)."""
-    return _kept_sum(A[:, :, None] * B[None], (1,))
-
-
 def _t(M: jax.Array) -> jax.Array:
     return jnp.swapaxes(M, 0, 1)
 
@@ -293,7 +288,7 @@ def _backward(C, F, z, u, limit):
         V, v = carry
         F_t, tau_t, u_t = inputs
         F_T = _t(F_t)
-        VF = _mm_kept(V, F_t)
+        VF = _kept_sum(V[:, :, None] * F_t[None], (1,))
         Q_terms = jnp.concatenate([C_batch[:, None], F_T[:, :, None] * VF[None]], 1)
         Q = _kept_sum(Q_terms, (1,))
         q_terms = jnp.concatenate([C * tau_t[None], F_T * v[None]], 1)
