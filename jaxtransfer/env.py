@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxtransfer._fusion import computed_once
 from jaxtransfer.faults import Fault
 from jaxtransfer.systems.base import (
     Params,
@@ -181,6 +182,7 @@ def step_components(
     fs: tuple | None,
     us: tuple,
     ws: tuple | None = None,
+    stages_once: bool = False,
 ) -> tuple[tuple, tuple | None, jax.Array, jax.Array]:
     """:func:`step` on components: every state entry its own array.
 
@@ -196,11 +198,28 @@ def step_components(
             lagged trapezoid, ``None`` for RK4. us: ``m`` action components.
         ws: ``n`` components of process noise added to the integrated state (before
             the state bound, the angle wrap and the reward), or ``None``.
+        stages_once: compute each evaluation of the vector field (RK4's four stages,
+            the lagged trapezoid's one) once into buffers that the rest of the step
+            reads (:func:`~jaxtransfer._fusion.computed_once`), instead of letting
+            XLA:CPU repeat it in every loop of the step. The same numbers, but XLA
+            may contract a different set of multiply-adds into FMAs, so the results
+            agree to float32 round-off; a state entry that is not finite makes the
+            whole derivative ``NaN`` (the rollouts flag such an episode diverged
+            either way). Faster for large states only
+            (:data:`jaxtransfer.rollout.STAGES_ONCE_FROM`). The MPC's model keeps
+            the default: its forward-mode Jacobians ran slower with it (clean
+            cart-pole plans 1.6x, in an uncommitted probe).
 
     Returns:
         ``(xs_next, fs_next, reward, terminated)``; ``fs_next`` is ``None`` for RK4.
     """
-    field = lambda z: vector_field_components(env.system, params, F_A, F_B, z, us)  # noqa: E731
+
+    def field(z):
+        x_dot = vector_field_components(env.system, params, F_A, F_B, z, us)
+        if not stages_once:
+            return x_dot
+        return tuple(computed_once(k, z[0]) for k in x_dot)
+
     dt, dtype = env.dt, xs[0].dtype
     if env.integrator == "lagged_trapezoid":
         f = field(xs)

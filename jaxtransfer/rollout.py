@@ -23,6 +23,16 @@ iteration drop the copies of the carried derivative that XLA:CPU makes at a loop
 back edge (1.4-1.5x on 4096 spring faults, ``benchmarks/soa_rollout.py``); RK4
 gained nothing."""
 
+STAGES_ONCE_FROM = 3
+"""The smallest state dimension whose rollouts compute each evaluation of the vector
+field once (``stages_once`` of :func:`~jaxtransfer.env.step_components`). XLA:CPU
+otherwise repeats the integrator's stages in each loop of a step, once per state
+component, return and bound check. Measured on 4096 diagonal faults x 10 episodes
+(``python benchmarks/stages_once.py``, results/benchmarks/stages_once.json), once over
+repeated: cart-pole 3.1x (both presets), spacecraft 10.3x (RK4) and 0.99x (the lagged
+trapezoid); below 3 states pendulum 1.43x / 0.98x (RK4 / lagged), spring 0.93x /
+1.06x, temperature 0.54x / 1.01x."""
+
 PolicyParams = Any
 Policy = Callable[[PolicyParams, jax.Array], jax.Array]
 """``policy(policy_params, x: (n,)) -> u: (m,)``; the raw action, before clipping."""
@@ -152,6 +162,7 @@ def _episode_loop(
     bound = env.state_bound
     process, sensor = env.process_noise_std, env.sensor_noise_std
     disturbed, sensed = bool(process.any()), bool(sensor.any())
+    stages_once = env.system.state_dim >= STAGES_ONCE_FROM
     if env.noisy:
         process_key, sensor_key = jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
 
@@ -167,7 +178,7 @@ def _episode_loop(
             us = tuple(jnp.clip(u, -env.action_limit, env.action_limit) for u in us)
         ws = _gaussian(process_key, index, process) if disturbed else None
         xs_next, fs_next, reward, terminated = step_components(
-            env, params, F_A, F_B, xs, fs if lagged else None, us, ws
+            env, params, F_A, F_B, xs, fs if lagged else None, us, ws, stages_once
         )
         fs_next = fs_next if lagged else ()
         if terminates:  # frozen once done; without a termination nothing ends early

@@ -1,9 +1,12 @@
 """The performance paths agree with the straightforward ones they replace.
 
-Component-wise steps, the batch-last rollout layout, the vectorised sin/cos, the exact
-mod 2 pi, and the unrolled small linear algebra (inverse, least squares, Jacobi eigen,
-Routh-Hurwitz, closed-form pseudo-inverse): each against ``jnp``/NumPy/SciPy.
+Component-wise steps, the batch-last rollout layout, the vector field computed once a
+stage, the vectorised sin/cos, the exact mod 2 pi, and the unrolled small linear
+algebra (inverse, least squares, Jacobi eigen, Routh-Hurwitz, closed-form
+pseudo-inverse): each against ``jnp``/NumPy/SciPy or the path it replaces.
 """
+
+import importlib
 
 import jax
 import jax.numpy as jnp
@@ -114,6 +117,40 @@ def test_batch_last_rollouts_equal_the_vmapped_ones(name, preset):
     np.testing.assert_array_equal(ours_hit, ref_hit)
     for a, b in zip(trajectories(linear_feedback), trajectories(plain), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "name, preset",
+    [("pendulum", "clean"), ("cartpole", "paper"), ("cartpole", "clean")],
+)
+def test_stages_computed_once_agree_with_the_repeated_ones(name, preset, monkeypatch):
+    """``stages_once`` (jaxtransfer.rollout.STAGES_ONCE_FROM) changes where XLA
+    computes the vector field, not what: the returns and trajectories agree to float32
+    round-off (a gentle gain), and the divergence flags exactly. The states' bound is
+    one float32 rounding of the initial scale a step, accumulated over the episode."""
+    env = make(name, preset)
+    A, B = linearize(env.system)
+    K = lqr(A, B, env.Q, 1.0)[0]
+    x0s = initial_states(env, 3, seed=2)
+    faults = _faults(env.system.state_dim, 4)
+    module = importlib.import_module("jaxtransfer.rollout")
+
+    def run(threshold):
+        monkeypatch.setattr(module, "STAGES_ONCE_FROM", threshold)
+        one = lambda f, x0: (  # noqa: E731
+            episode_return(env, linear_feedback, K, f, x0),
+            rollout(env, linear_feedback, K, f, x0),
+        )
+        per_fault = lambda f: jax.vmap(lambda x0: one(f, x0))(x0s)  # noqa: E731
+        return jax.tree.leaves(jax.jit(jax.vmap(per_fault))(faults))
+
+    once, repeated = run(1), run(10**9)
+    (returns, hit, *steps), (ref_returns, ref_hit, *ref_steps) = once, repeated
+    np.testing.assert_allclose(returns, ref_returns, rtol=2e-6)
+    np.testing.assert_array_equal(hit, ref_hit)
+    drift = env.episode_length * np.finfo(np.float32).eps * np.abs(x0s).max()
+    for a, b in zip(steps, ref_steps, strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-6, atol=drift)
 
 
 def test_small_linear_algebra_matches_numpy():

@@ -34,6 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxtransfer._fusion import computed_once
+
 
 def _two_over_pi_bits(bits: int) -> int:
     """``floor(2/pi 2^bits)``, from Machin's formula in exact rational arithmetic."""
@@ -153,27 +155,16 @@ def _sincos_core(y, want_cos: bool):
         parity = (n & 1) == 1
         cosine = ~parity if want_cos else parity
         value = _polynomial(r * sign, r * r, cosine, (quadrant & 2) == 2)
-        value = _materialised(value.astype(jnp.float32), y)
+        # Computed once: each ``sin`` is ~60 operations, which XLA:CPU would otherwise
+        # repeat in every loop of a step that reads it (jaxtransfer/_fusion.py). ``NaN``
+        # where ``y`` is not finite, and ``value`` is ``NaN`` there already.
+        value = computed_once(value.astype(jnp.float32), y)
         tiny = top < _TINY
         if want_cos:
             value = jnp.where(tiny, jnp.float32(1.0), value)
         else:
             value = jnp.where(tiny, y, value)
         return jnp.where(top >= 0x7F8, jnp.float32(jnp.nan), value)  # inf, nan
-
-
-def _materialised(value, y):
-    """``value`` divided by ``1 + 0 y``: the same number (``NaN`` where ``y`` is not
-    finite, and ``value`` is ``NaN`` there already), but ending in a division, which
-    XLA's fusion counts as expensive and so does not duplicate into every consumer.
-
-    XLA:CPU makes one loop per value a step carries and, for cheap producers, repeats
-    in each the part of the step it reads: a rollout of RK4 on the cart-pole would
-    evaluate these ~60 operations per ``sin`` several times over. (``jnp.sin``'s
-    library call is not duplicated for the same reason.) ``0 y`` is not folded away
-    (``0 * inf`` is ``NaN``), so the division stays.
-    """
-    return value / (1.0 + 0.0 * y)
 
 
 @jax.custom_jvp
