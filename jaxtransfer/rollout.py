@@ -173,12 +173,13 @@ def _episode_loop(
     def one_step(carry, index):
         xs, fs, ys, done, memory, total, hit = carry
         ys = ys if sensed else xs
-        us, memory = act(memory, ys, fs if lagged else None)
+        f_prev = fs if lagged else None
+        us, memory = act(memory, ys, f_prev)
         if clip:
             us = tuple(jnp.clip(u, -env.action_limit, env.action_limit) for u in us)
         ws = _gaussian(process_key, index, process) if disturbed else None
         xs_next, fs_next, reward, terminated = step_components(
-            env, params, F_A, F_B, xs, fs if lagged else None, us, ws, stages_once
+            env, params, F_A, F_B, xs, f_prev, us, ws, stages_once=stages_once
         )
         fs_next = fs_next if lagged else ()
         if terminates:  # frozen once done; without a termination nothing ends early
