@@ -119,20 +119,20 @@ def test_batch_last_rollouts_equal_the_vmapped_ones(name, preset):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize(
-    "name, preset",
-    [("pendulum", "clean"), ("cartpole", "paper"), ("cartpole", "clean")],
-)
-def test_stages_computed_once_agree_with_the_repeated_ones(name, preset, monkeypatch):
-    """``stages_once`` (jaxtransfer.rollout.STAGES_ONCE_FROM) changes where XLA
-    computes the vector field, not what: the returns and trajectories agree to float32
-    round-off (a gentle gain), and the divergence flags exactly. The states' bound is
-    one float32 rounding of the initial scale a step, accumulated over the episode."""
-    env = make(name, preset)
+@pytest.mark.parametrize("preset", ["paper", "clean"])
+def test_stages_computed_once_agree_with_the_repeated_ones(preset, monkeypatch):
+    """``stages_once`` (on by default for the cart-pole, jaxtransfer.rollout's
+    STAGES_ONCE_FROM) changes where XLA computes the vector field, not what: with a
+    gentle gain the returns agree to float32 round-off and the divergence flags
+    exactly; the trajectories within one rounding of their largest entry a step,
+    accumulated over the episode."""
+    env = make("cartpole", preset)
     A, B = linearize(env.system)
     K = lqr(A, B, env.Q, 1.0)[0]
     x0s = initial_states(env, 3, seed=2)
-    faults = _faults(env.system.state_dim, 4)
+    rng = np.random.default_rng(3)
+    draw = lambda: (np.eye(4) + 0.3 * rng.standard_normal((4, 4, 4))).astype(np.float32)  # noqa: E731
+    faults = Fault(F_A=draw(), F_B=draw())
     module = importlib.import_module("jaxtransfer.rollout")
 
     def run(threshold):
@@ -144,13 +144,15 @@ def test_stages_computed_once_agree_with_the_repeated_ones(name, preset, monkeyp
         per_fault = lambda f: jax.vmap(lambda x0: one(f, x0))(x0s)  # noqa: E731
         return jax.tree.leaves(jax.jit(jax.vmap(per_fault))(faults))
 
+    assert env.system.state_dim >= module.STAGES_ONCE_FROM  # the default path
     once, repeated = run(1), run(10**9)
     (returns, hit, *steps), (ref_returns, ref_hit, *ref_steps) = once, repeated
     np.testing.assert_allclose(returns, ref_returns, rtol=2e-6)
     np.testing.assert_array_equal(hit, ref_hit)
-    drift = env.episode_length * np.finfo(np.float32).eps * np.abs(x0s).max()
+    per_step = env.episode_length * np.finfo(np.float32).eps
     for a, b in zip(steps, ref_steps, strict=True):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-6, atol=drift)
+        b = np.asarray(b, np.float64)
+        np.testing.assert_allclose(a, b, rtol=0, atol=per_step * np.abs(b).max())
 
 
 def test_small_linear_algebra_matches_numpy():
