@@ -16,6 +16,8 @@ PY=${PY:-.venv/bin/python}
 OUT=results/benchmarks
 # Issue 11, target 1: the library's rollout against hand-written structure-of-arrays ones.
 $PY benchmarks/soa_rollout.py --faults 4096 --episodes 10 --repeats 5 --out $OUT/soa_rollout.json
+# What computing each vector-field evaluation once buys the rollouts (STAGES_ONCE_FROM).
+$PY benchmarks/stages_once.py --out $OUT/stages_once.json
 # What a float32 sin/cos would buy the pendulum's and cart-pole's rollouts.
 $PY benchmarks/trig_variants.py --out $OUT/trig_variants.json
 # The issue's NumPy reference (the spring, paper preset, 4096 rotation faults).

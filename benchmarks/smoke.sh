@@ -11,6 +11,7 @@ PY=${PY:-.venv/bin/python}
 OUT=${1:-/tmp/jaxtransfer_bench}
 mkdir -p "$OUT"
 $PY benchmarks/soa_rollout.py --faults 64 --episodes 2 --repeats 1 --out $OUT/soa_rollout.json
+$PY benchmarks/stages_once.py --faults 8 --episodes 2 --repeats 1 --out $OUT/stages_once.json
 $PY benchmarks/trig_variants.py --faults 8 --episodes 2 --repeats 1 --out $OUT/trig_variants.json
 $PY benchmarks/numpy_sweep.py --system spring_mass --family rotation_scale_random \
     --faults 64 --preset paper --loop-faults 2 --out $OUT/numpy_sweep.json

@@ -665,6 +665,36 @@ def soa_section(soa: dict) -> list[str]:
     return [*lines, ""]
 
 
+def stages_once_section(result: dict) -> list[str]:
+    lines = [
+        "## Each vector-field evaluation computed once, or repeated (`stages_once.py`)",
+        "",
+        f"{provenance(result)}; the library's evaluation rollout, {result['faults']} "
+        f"faults x {result['episodes']} episodes, median of {result['repeats']} warm "
+        "calls, the two timed alternately; the library computes the stages once from "
+        f"{result['stages_once_from']} states. Episodes outside rtol 1e-4: on the timed "
+        "inputs, and with the initial states one ulp off (the chaos level).",
+        "",
+        "| system/preset | repeated M env-steps/s | once | once / repeated | loops a "
+        "step (repeated -> once) | library | episodes moved | chaos level | load |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key, row in result["results"].items():
+        loops = [
+            row[k]["loops"][0]["fusions"] if row[k]["loops"] else "?"
+            for k in ("repeated", "once")
+        ]
+        check = row["check"]
+        moved = 1 - check["timed_inputs"]["returns_within_rtol_1e-4"]
+        chaos = 1 - check["repeated_vs_itself_x0_plus_1ulp"]["returns_within_rtol_1e-4"]
+        lines.append(
+            f"| {key} | {row['repeated']['msteps_per_s']} | {row['once']['msteps_per_s']} "
+            f"| {row['once_over_repeated']}x | {loops[0]} -> {loops[1]} | "
+            f"{row['library_default']} | {moved:.2%} | {chaos:.2%} | {figure_mark(row)} |"
+        )
+    return [*lines, ""]
+
+
 def compile_section(result: dict) -> list[str]:
     lines = [
         "## What a cold process pays before the first result (`compile_profile.py`)",
@@ -961,6 +991,7 @@ def reproduce_section() -> list[str]:
 
 SECTIONS = (
     ("soa_rollout", soa_section),
+    ("stages_once", stages_once_section),
     ("lqr_sweep", lqr_section),
     ("lqr_sweep_workers", workers_section),
     ("lqr_sweep_strategies_default", strategies_section),
