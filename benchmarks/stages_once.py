@@ -24,7 +24,6 @@ leaves. A benchmark, not a library path: it assigns the module constant before t
 import argparse
 import importlib
 import json
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -33,7 +32,7 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import LOADED, finish, load, provenance  # noqa: E402
+from _common import LOADED, finish, provenance  # noqa: E402
 from soa_rollout import (  # noqa: E402
     agreement,
     dense_faults,
@@ -43,6 +42,7 @@ from soa_rollout import (  # noqa: E402
     loop_shapes,
     sample_faults,
     source_gain,
+    timed_pair,
 )
 
 import jaxtransfer  # noqa: E402
@@ -80,29 +80,22 @@ def benchmark(name: str, preset: str, args) -> dict:
             )
     finally:
         rollout.STAGES_ONCE_FROM = default
-    times = {label: [] for label in VARIANTS}
-    load_start = load()
-    for _ in range(args.repeats):
-        for label, fn in compiled.items():
-            start = time.perf_counter()
-            jax.block_until_ready(fn(*inputs))
-            times[label].append(time.perf_counter() - start)
-    load_end = load()
-    warm = {label: statistics.median(times[label]) for label in VARIANTS}
-    for label in VARIANTS:
+    timings = timed_pair(compiled, inputs, args.repeats)  # alternately, medians
+    for label, (_, warm, _, _, _, _) in timings.items():
         entry[label] |= {
-            "warm_s": round(warm[label], 4),
-            "msteps_per_s": round(steps / warm[label] / 1e6, 1),
+            "warm_s": round(warm, 4),
+            "msteps_per_s": round(steps / warm / 1e6, 1),
         }
-    both = lambda label, a: (
-        np.asarray(compiled[label](*a)),
-        np.asarray(flags[label](*a)),
-    )  # noqa: E731
+    load_start, load_end = timings["repeated"][3], timings["repeated"][4]
+
+    def both(label, a):
+        return np.asarray(compiled[label](*a)), np.asarray(flags[label](*a))
+
     dense = dense_faults(env.system.state_dim, args.faults, args.seed)
     gentle = (source_gain(env, R=1.0), *dense, x0s)
     nudged = (K, F_A, F_B, np.nextafter(x0s, np.float32(np.inf)))
     return entry | {
-        "once_over_repeated": round(warm["repeated"] / warm["once"], 2),
+        "once_over_repeated": round(timings["repeated"][1] / timings["once"][1], 2),
         "check": {
             "timed_inputs": agreement(both("once", inputs), both("repeated", inputs)),
             "gentle_gain_dense_faults": agreement(
