@@ -370,8 +370,8 @@ def plan_profile(env, config, batch, x0s) -> dict:
     Jacobians by ``jax.jacfwd``), each ``jit(vmap)``-ed over the faults."""
     import jax
     import jax.numpy as jnp
+    import mpc_throughput
 
-    from jaxtransfer.control.mpc import mpc_model, plan
     from jaxtransfer.env import reset, step
 
     T, solver = config.horizon, config.solver
@@ -379,8 +379,7 @@ def plan_profile(env, config, batch, x0s) -> dict:
     u = jnp.full((env.system.action_dim,), 0.1, jnp.float32)
     params = env.system.nominal_params
 
-    def one_plan(fault, x0):
-        return plan(env, mpc_model(env, fault), reset(env, x0), config).u
+    one_plan = mpc_throughput.plan_actions(env, config)
 
     def trial_steps(fault, x0):
         def body(state, _):

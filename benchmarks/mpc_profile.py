@@ -47,14 +47,8 @@ def profile(system, preset, batch, repeats, top, hlo_path) -> dict:
     import jax
     import mpc_throughput
 
-    from jaxtransfer.control.mpc import mpc_model, plan
-    from jaxtransfer.env import reset
-
     env, config, faults, x0s = mpc_throughput.mpc_inputs(system, preset, batch, 0)
-
-    def one_plan(fault, x0):
-        return plan(env, mpc_model(env, fault), reset(env, x0), config).u
-
+    one_plan = mpc_throughput.plan_actions(env, config)
     start = time.perf_counter()
     compiled = jax.jit(jax.vmap(one_plan)).lower(faults, x0s).compile()
     compile_s = time.perf_counter() - start

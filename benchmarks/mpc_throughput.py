@@ -265,6 +265,18 @@ def mpc_inputs(name, preset, num_faults, seed):
     return env, mpc_config(env), faults, initial_states(env, num_faults, seed)
 
 
+def plan_actions(env, config):
+    """``(fault, x0: (n,)) -> u: (T, m)``: the MPC plan from ``x0`` on the model of
+    ``fault`` (one plan of ``pi_mpc``), to ``vmap`` over faults."""
+    from jaxtransfer.control.mpc import mpc_model, plan
+    from jaxtransfer.env import reset
+
+    def one_plan(fault, x0):
+        return plan(env, mpc_model(env, fault), reset(env, x0), config).u
+
+    return one_plan
+
+
 def batched_mpc(name, preset, num_faults, seed) -> BatchedMPC:
     """:class:`BatchedMPC` of ``name`` on ``num_faults`` diagonal faults of ``seed``."""
     env, config, faults, x0s = mpc_inputs(name, preset, num_faults, seed)

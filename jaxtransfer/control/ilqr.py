@@ -26,7 +26,7 @@ Cholesky on the entries, not one LAPACK call per matrix. The scans that step the
 model carry the state by components, so that XLA does not fuse every component's
 step into one loop per output entry. For the same reason the Riccati pass's ``V F``,
 ``Q`` and ``q`` and the forward pass's feedback are each one reduce
-(:func:`_kept_sum`), computed once, rather than sums of products that XLA:CPU would
+(:func:`~jaxtransfer._fusion.kept_sum`), computed once, rather than sums of products that XLA:CPU would
 recompute inside every consumer (``benchmarks/mpc_plan.py``; docs/benchmarks.md,
 target 5).
 """
@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxtransfer._fusion import kept_sum
 from jaxtransfer._linalg import cholesky_factor, cholesky_solve
 
 CONVERGENCE_EPS = 1e-7
@@ -99,17 +100,6 @@ def _mm(A: jax.Array, B: jax.Array) -> jax.Array:
     """``A @ B`` for ``A: (p, q, ...)``, ``B: (q, r, ...)`` -> ``(p, r, ...)``."""
     terms = [A[:, k][:, None] * B[k][None] for k in range(A.shape[1])]
     return functools.reduce(jnp.add, terms)
-
-
-def _kept_sum(terms: jax.Array, axes: tuple[int, ...]) -> jax.Array:
-    """``terms`` summed over ``axes`` as one reduce, which XLA:CPU computes once into
-    a buffer: a sum of products by unrolled adds is fused into every consumer instead,
-    and recomputed there for each entry the consumer reads (a Riccati stage reads
-    each entry of ``Q`` from every entry of ``V``). The reduction adds as ``a - (-b)``,
-    exactly ``a + b``, which keeps it off YNNPACK's reduce, slower on these short
-    axes."""
-    zero = np.zeros((), terms.dtype)
-    return jax.lax.reduce(terms, zero, lambda a, b: a - (-b), axes)
 
 
 def _t(M: jax.Array) -> jax.Array:
@@ -288,11 +278,11 @@ def _backward(C, F, z, u, limit):
         V, v = carry
         F_t, tau_t, u_t = inputs
         F_T = _t(F_t)
-        VF = _kept_sum(V[:, :, None] * F_t[None], (1,))
+        VF = kept_sum(V[:, :, None] * F_t[None], (1,))
         Q_terms = jnp.concatenate([C_batch[:, None], F_T[:, :, None] * VF[None]], 1)
-        Q = _kept_sum(Q_terms, (1,))
+        Q = kept_sum(Q_terms, (1,))
         q_terms = jnp.concatenate([C * tau_t[None], F_T * v[None]], 1)
-        q = _kept_sum(q_terms, (1,))
+        q = kept_sum(q_terms, (1,))
         Q_xx, Q_xu, Q_ux, Q_uu = Q[:nz, :nz], Q[:nz, nz:], Q[nz:, :nz], Q[nz:, nz:]
         q_x, q_u = q[:nz], q[nz:]
         k, free = box_qp(Q_uu, q_u, -limit - u_t, limit - u_t)
@@ -314,7 +304,7 @@ def _forward(model, params, C, z0, z, u, K, k, alpha, limit):
     def control(zs_new, z_t, u_t, K_t, k_t):
         dz = [z_i - z_t[i] for i, z_i in enumerate(zs_new)]
         products = jnp.stack([K_t[:, j] * d[None] for j, d in enumerate(dz)], 1)
-        feedback = _kept_sum(products, (1,))
+        feedback = kept_sum(products, (1,))
         return jnp.clip(u_t + alpha * k_t + feedback, -limit, limit)
 
     def body(zs_new, inputs):
