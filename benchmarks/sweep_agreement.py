@@ -13,6 +13,12 @@ float64 value by as much, the rerun moved within round-off.
     python benchmarks/sweep_agreement.py OLD_FOLDER NEW_FOLDER --precision-check \\
         --out results/benchmarks/sweep_agreement_rotation_scale_random.json
 
+With ``--ulp-check`` it reruns each LQR pair's sweep (``NEW_FOLDER``'s settings, this
+checkout) twice in one process, once with the identification buffers' start states
+moved by one float32 ulp: how many faults that moves is the pipeline's own round-off
+level, against which the rerun's counts are read (pin the process to one CPU for the
+spacecraft, ``taskset -c 0``: docs/safety.md, "The hang, diagnosed").
+
 ``OLD_FOLDER`` e.g. a ``git worktree`` of the committed results; each folder is a
 sweep's ``--out``.
 """
@@ -134,11 +140,54 @@ def precision_check(system: str, old: Path, new: Path, sample: int, seed: int) -
     return out
 
 
+def ulp_check(new: Path) -> dict:
+    """Per policy, faults whose mean return moves by more than each threshold when
+    the buffer's start states move by one ulp (the sweep of ``new``'s settings)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxtransfer import tasks
+    from jaxtransfer.experiments import SweepConfig, controller
+    from jaxtransfer.experiments.runner import chunk_evaluator, sweep_faults
+
+    config = SweepConfig(**json.loads((new / "summary.json").read_text())["config"])
+    env = tasks.make(config.system, config.preset)
+    context = controller(config.controller).context(env, config, None)
+    starts = np.asarray(context["x0s_buffer"])
+    moved = context | {
+        "x0s_buffer": jnp.asarray(np.nextafter(starts, np.float32(np.inf)))
+    }
+    faults = sweep_faults(config)
+    evaluate = chunk_evaluator(env, config)
+
+    def mean_returns(ctx) -> dict:
+        parts = []
+        for start in range(0, config.faults, config.chunk_size):
+            index = np.arange(start, min(start + config.chunk_size, config.faults))
+            chunk = jax.tree.map(lambda a: jnp.asarray(a[index]), faults)
+            out = evaluate(ctx, chunk, index.astype(np.int32))
+            parts.append(
+                {k: np.asarray(v) for k, v in out.items() if k.startswith("returns_")}
+            )
+        return {k: np.concatenate([p[k] for p in parts]).mean(-1) for k in parts[0]}
+
+    base, perturbed = mean_returns(context), mean_returns(moved)
+    out = {}
+    for key in base:
+        rel = _relative(base[key], perturbed[key])
+        out[key.removeprefix("returns_")] = {
+            **{f"above_{t}": int((rel > t).sum()) for t in THRESHOLDS},
+            "largest": float(rel.max()),
+        }
+    return {"buffer_starts_plus_one_ulp": out}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("old", type=Path)
     parser.add_argument("new", type=Path)
     parser.add_argument("--precision-check", action="store_true")
+    parser.add_argument("--ulp-check", action="store_true")
     parser.add_argument("--sample", type=int, default=256, help="faults per group")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path)
@@ -158,6 +207,8 @@ def main() -> None:
             entry["precision_check"] = precision_check(
                 system, args.old / pair, args.new / pair, args.sample, args.seed
             )
+        if args.ulp_check and controller == "lqr":
+            entry["ulp_check"] = ulp_check(args.new / pair)
         result["pairs"][pair] = entry
         print(pair, json.dumps(entry), flush=True)
     if args.out:

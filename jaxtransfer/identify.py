@@ -13,7 +13,11 @@ elementwise over a batch of fits, no LAPACK call in a ``vmap``-ped loop). The si
 values ``s`` of ``Z`` below ``RCOND * s_max`` are truncated as an SVD of ``Z`` would
 (squaring costs nothing here: at the cut-off ``s^2 / s_max^2 = 1e-12`` is still four
 orders above float64's round-off), and the rank, condition number ``s_max / s_min`` and
-residual are returned with the fit. Fault estimates are ``F_A = A_t A_s^+`` and
+residual are returned with the fit. The sums (:class:`NormalEquations`) can also be
+added step by step in a rollout's carry (:func:`add_rows`,
+:func:`~jaxtransfer.rollout.rollout_with_sum`), so that a buffer's rows are never
+written: the per-fault fits of a sweep (:func:`~jaxtransfer.experiments.adaptation.adapt`)
+are :func:`fit_normal_equations` of those. Fault estimates are ``F_A = A_t A_s^+`` and
 ``F_B = B_t B_s^+``.
 """
 
@@ -51,44 +55,142 @@ about 5 for n + m <= 6; larger Gram matrices go to LAPACK's ``eigh``,
 :data:`~jaxtransfer._linalg.UNROLLED_EIGEN_MAX`)."""
 
 
+class NormalEquations(NamedTuple):
+    """A least-squares fit's sums over the valid rows, float64, by entries: with ``Z =
+    [x, u]`` (``p = n + m`` columns) and ``Y = x_next``, ``gram[a][b] = Z_a^T Z_b``
+    (``a <= b``), ``cross[a][k] = Z_a^T Y_k``, ``squares[k] = Y_k^T Y_k`` and the
+    ``count`` of rows. Each entry has one shape (e.g. ``()``, or ``(E,)`` partial sums
+    per episode, which :func:`fit_normal_equations` adds)."""
+
+    gram: tuple
+    cross: tuple
+    squares: tuple
+    count: jax.Array
+
+
+def _products(z, y, w) -> NormalEquations:
+    """The summands of one row (or elementwise of many), float64; call under x64."""
+    Z = [jnp.asarray(c, jnp.float64) * w for c in z]
+    Y = [jnp.asarray(c, jnp.float64) * w for c in y]
+    p = len(Z)
+    return NormalEquations(
+        gram=tuple(tuple(Z[a] * Z[b] for b in range(a, p)) for a in range(p)),
+        cross=tuple(tuple(Z[a] * Yk for Yk in Y) for a in range(p)),
+        squares=tuple(Yk * Yk for Yk in Y),
+        count=w,
+    )
+
+
+def no_rows(p: int, n: int, shape=()) -> NormalEquations:
+    """The sums of no rows: zeros of ``shape`` for ``p`` regressors and ``n`` targets."""
+    with jax.enable_x64(True):
+        zeros = jnp.zeros(shape, jnp.float64)
+        return _products([zeros] * p, [zeros] * n, zeros)
+
+
+def add_rows(sums: NormalEquations, z, y, mask) -> NormalEquations:
+    """``sums`` with the rows ``z`` (``p`` columns), ``y`` (``n``) where ``mask``
+    added elementwise: one step of an episode, each entry of the sums' shape (what
+    a rollout keeps in its carry instead of recording the rows)."""
+    with jax.enable_x64(True):
+        rows = _products(z, y, jnp.asarray(mask, jnp.float64))
+        return jax.tree.map(jnp.add, sums, rows)
+
+
+def normal_equations(z, y, mask) -> NormalEquations:
+    """The sums over rows of any shape ``rows`` (``(T,)``, ``(E, T)``): ``z``, ``y``
+    ``p`` and ``n`` arrays ``rows``, the columns of ``[x, u]`` and ``x_next``;
+    ``mask: rows`` bool. Episodes are summed without flattening them (a reshape of a
+    rollout's batch-last output would copy it)."""
+    axes = tuple(range(-jnp.ndim(mask), 0))
+    with jax.enable_x64(True):
+        rows = _products(z, y, jnp.asarray(mask, jnp.float64))
+        return jax.tree.map(lambda a: jnp.sum(a, axes), rows)
+
+
+def _total(a):
+    """The sum over all of an entry's axes."""
+    return jnp.sum(a, tuple(range(jnp.ndim(a))))
+
+
+def _solve(sums: NormalEquations, dt):
+    """``(P_T: (p, n), G, C, A, B, rank, condition)``, float64, of the sums (``G``,
+    ``C`` as nested lists of entries); call under x64."""
+    p, n = len(sums.gram), len(sums.squares)
+    G = [[None] * p for _ in range(p)]
+    for a in range(p):
+        for b in range(a, p):
+            G[a][b] = G[b][a] = _total(sums.gram[a][b - a])
+    C = [[_total(c) for c in row] for row in sums.cross]
+    eigenvalues, V = symmetric_eigen(from_entries(G), JACOBI_SWEEPS)
+    s = jnp.sqrt(jnp.maximum(eigenvalues, 0.0))
+    s_max, s_min = jnp.max(s, -1), jnp.min(s, -1)
+    keep = s > RCOND * s_max[..., None]
+    inverse = jnp.where(keep, 1.0 / jnp.where(keep, eigenvalues, 1.0), 0.0)
+    # P^T = G^+ C = V diag(1/s^2) V^T C, with the truncated directions dropped.
+    VtC = matmul(jnp.swapaxes(V, -1, -2), from_entries(C))
+    P_T = matmul(V, inverse[..., :, None] * VtC)  # (n + m, n): Y ~ Z P^T
+    P = jnp.swapaxes(P_T, -1, -2)
+    A = (P[..., :, :n] - jnp.eye(n)) / dt
+    B = P[..., :, n:] / dt
+    rank = keep.sum(-1).astype(jnp.int32)
+    condition = jnp.where(jnp.all(keep, -1), s_max / s_min, jnp.inf)
+    return P_T, G, C, A, B, rank, condition
+
+
+def fit_normal_equations(sums: NormalEquations, dt, dtype=jnp.float32):
+    """``(A, B, FitDiagnostics)``, of ``dtype``, from :class:`NormalEquations` (each
+    entry summed over its axes first); no checks, jit/vmap-safe.
+
+    Without the rows, each target's squared residual is ``y^T y - 2 p^T c + p^T G p``
+    (``p``, ``c`` its columns of ``P^T`` and ``Z^T Y``): it keeps the float64
+    round-off of ``y^T y`` summed over the steps, a floor of about ``1e-7`` of the
+    RMS of ``x_next`` after the square root, the float32 data's own precision.
+    """
+    n = len(sums.squares)
+    with jax.enable_x64(True):
+        P_T, G, C, A, B, rank, condition = _solve(sums, dt)
+        G, C = from_entries(G), from_entries(C)
+        GP = matmul(G, P_T)
+        squares = sum(
+            _total(sums.squares[k])
+            - 2 * jnp.sum(P_T[:, k] * C[:, k])
+            + jnp.sum(P_T[:, k] * GP[:, k])
+            for k in range(n)
+        )
+        count = jnp.maximum(_total(sums.count), 1.0)
+        residual = jnp.sqrt(jnp.maximum(squares, 0.0) / (count * n))
+        return (
+            A.astype(dtype),
+            B.astype(dtype),
+            FitDiagnostics(rank, condition.astype(dtype), residual.astype(dtype)),
+        )
+
+
 def fit_columns(z, y, mask, dt):
     """``(A, B, FitDiagnostics)`` from regressor columns: no checks, jit/vmap-safe.
 
     Args:
-        z: ``n + m`` arrays ``(T,)``, the columns of ``[x, u]``; y: ``n`` arrays
-            ``(T,)``, the columns of ``x_next``; mask: ``(T,)`` bool; dt: the step.
+        z: ``n + m`` arrays ``rows``, the columns of ``[x, u]``; y: ``n`` arrays
+            ``rows``, the columns of ``x_next``; mask: ``rows`` bool; dt: the step.
+            ``rows``: any shape (:func:`normal_equations`). The residual is summed
+            over the rows in a second pass.
     """
     n, p = len(y), len(z)
     dtype = jnp.result_type(*z, *y)
+    axes = tuple(range(-jnp.ndim(mask), 0))
+    total = lambda a: jnp.sum(a, axes)  # noqa: E731
     with jax.enable_x64(True):
+        P_T, _, _, A, B, rank, condition = _solve(normal_equations(z, y, mask), dt)
         w = jnp.asarray(mask, jnp.float64)
         Z = [jnp.asarray(c, jnp.float64) * w for c in z]
-        Y = [jnp.asarray(c, jnp.float64) * w for c in y]
-        G = [[None] * p for _ in range(p)]
-        for a in range(p):
-            for b in range(a, p):
-                G[a][b] = G[b][a] = jnp.sum(Z[a] * Z[b], -1)
-        C = [[jnp.sum(Z[a] * Y[k], -1) for k in range(n)] for a in range(p)]
-        eigenvalues, V = symmetric_eigen(from_entries(G), JACOBI_SWEEPS)
-        s = jnp.sqrt(jnp.maximum(eigenvalues, 0.0))
-        s_max, s_min = jnp.max(s, -1), jnp.min(s, -1)
-        keep = s > RCOND * s_max[..., None]
-        inverse = jnp.where(keep, 1.0 / jnp.where(keep, eigenvalues, 1.0), 0.0)
-        # P^T = G^+ C = V diag(1/s^2) V^T C, with the truncated directions dropped.
-        VtC = matmul(jnp.swapaxes(V, -1, -2), from_entries(C))
-        P_T = matmul(V, inverse[..., :, None] * VtC)  # (n + m, n): Y ~ Z P^T
-        P = jnp.swapaxes(P_T, -1, -2)
-        A = (P[..., :, :n] - jnp.eye(n)) / dt
-        B = P[..., :, n:] / dt
-        rank = keep.sum(-1).astype(jnp.int32)
-        condition = jnp.where(jnp.all(keep, -1), s_max / s_min, jnp.inf)
-        count = jnp.maximum(w.sum(-1), 1.0)
+        count = jnp.maximum(total(w), 1.0)
         squares = 0.0
         for k in range(n):
-            fitted = functools.reduce(
-                jnp.add, [Z[a] * P_T[..., a, k, None] for a in range(p)]
+            fitted = functools.reduce(jnp.add, [Z[a] * P_T[a, k] for a in range(p)])
+            squares = squares + total(
+                (jnp.asarray(y[k], jnp.float64) * w - fitted) ** 2
             )
-            squares = squares + jnp.sum((Y[k] - fitted) ** 2, -1)
         residual = jnp.sqrt(squares / (count * n))
         return (
             A.astype(dtype),

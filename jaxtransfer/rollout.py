@@ -129,6 +129,22 @@ class Trajectory(NamedTuple):
     valid: jax.Array
 
 
+class StepSum(NamedTuple):
+    """A per-step quantity summed over an episode in the scan's carry, instead of
+    recorded as ``(T, ...)`` rows (e.g. a fit's
+    :class:`~jaxtransfer.identify.NormalEquations`).
+
+    Attributes:
+        zeros: ``zeros(shape)`` the sum of no steps, its entries of the batch shape.
+        add: ``add(total, xs, us, xs_next, valid)`` the total with one step added;
+            ``xs``, ``us``, ``xs_next`` are tuples of components (arrays of the batch
+            shape) of what :class:`Trajectory` records, ``valid`` bool. Elementwise.
+    """
+
+    zeros: Callable[[tuple], Any]
+    add: Callable[..., Any]
+
+
 def _gaussian(key, index, scales):
     """``scales[i] * N(0, 1)`` components of step ``index``, drawn from ``key``."""
     z = jax.random.normal(jax.random.fold_in(key, index), (len(scales),))
@@ -136,7 +152,7 @@ def _gaussian(key, index, scales):
 
 
 def _episode_loop(
-    env, act, memory, params, F_A, F_B, xs, period, clip, record, key=None
+    env, act, memory, params, F_A, F_B, xs, period, clip, record, key=None, summed=None
 ):
     """The episode loop on components: ``(final carry, per-step outputs)`` of one scan.
 
@@ -144,11 +160,12 @@ def _episode_loop(
     each an array of one batch shape (``()`` for one episode under ``vmap``), and the
     fault's entries are split out once, before the scan. ``act(memory, ys, fs) -> (us,
     memory)`` is the policy on components of the measured state ``ys``;
-    ``record(ys, us, ys_next, reward, valid)`` gives each step's output. The carry is
-    ``(xs, fs, ys, done, memory, return, hit_bound)``, with ``fs`` the lagged
+    ``record(ys, us, ys_next, reward, valid)`` gives each step's output, and a
+    :class:`StepSum` ``summed`` adds each step to a sum in the carry. The carry is
+    ``(xs, fs, ys, done, memory, return, hit_bound, sum)``, with ``fs`` the lagged
     trapezoid's ``f_prev`` (empty for RK4), ``ys`` the current measurement (empty
     without sensor noise) and ``done`` frozen at ``False`` where the task cannot
-    terminate. ``F_A``, ``F_B``: the fault's entries
+    terminate and ``sum`` empty without ``summed``. ``F_A``, ``F_B``: the fault's entries
     (:func:`~jaxtransfer.systems.base.fault_entries`). ``key``: the episode's noise
     key where the preset has noise (:func:`noise_keys`), else ``None``.
 
@@ -171,7 +188,7 @@ def _episode_loop(
         return tuple(x + v for x, v in zip(xs, vs, strict=True))
 
     def one_step(carry, index):
-        xs, fs, ys, done, memory, total, hit = carry
+        xs, fs, ys, done, memory, total, hit, sums = carry
         ys = ys if sensed else xs
         f_prev = fs if lagged else None
         us, memory = act(memory, ys, f_prev)
@@ -197,20 +214,25 @@ def _episode_loop(
         hit = functools.reduce(jnp.logical_or, out_of_bounds, hit)
         ys_next = measure(xs_next, index + 1) if sensed else xs_next
         carry = (xs_next, fs_next, ys_next if sensed else (), done, memory)
-        carry = (*carry, total + reward, hit)
+        if summed is not None:
+            sums = summed.add(sums, ys, us, ys_next, valid)
+        carry = (*carry, total + reward, hit, sums)
         return carry, record(ys, us, ys_next, reward, valid)
 
     shape = jnp.shape(xs[0])
     false = jnp.zeros(shape, bool)
     fs = tuple(jnp.zeros_like(x) for x in xs) if lagged else ()
     ys = measure(xs, 0) if sensed else ()
-    init = (xs, fs, ys, false, memory, jnp.zeros(shape, jnp.float32), false)
+    sums = () if summed is None else summed.zeros(shape)
+    init = (xs, fs, ys, false, memory, jnp.zeros(shape, jnp.float32), false, sums)
     steps = -(-env.episode_length // period) * period
     unroll = UNROLL.get(env.integrator, 1)
     return jax.lax.scan(one_step, init, jnp.arange(steps), unroll=unroll)
 
 
-def _scan_episode(env, policy, policy_params, params, fault, x0, clip, record, key):
+def _scan_episode(
+    env, policy, policy_params, params, fault, x0, clip, record, key, summed=None
+):
     """One episode (``x0: (n,)``) through :func:`_episode_loop`; ``vmap`` it.
 
     A plain policy marked :func:`batch_last` takes :func:`_batch_last_episode`, which
@@ -226,7 +248,8 @@ def _scan_episode(env, policy, policy_params, params, fault, x0, clip, record, k
         )
     key = key if env.noisy else None
     if getattr(policy, "batch_last", False) and params is None and key is None:
-        return _batch_last_episode(env, policy, clip, record)(policy_params, fault, x0)
+        episode = _batch_last_episode(env, policy, clip, record, summed)
+        return episode(policy_params, fault, x0)
     policy = as_stateful(policy)
     params = env.system.nominal_params if params is None else params
     start = reset(env, x0)
@@ -241,7 +264,7 @@ def _scan_episode(env, policy, policy_params, params, fault, x0, clip, record, k
     F_A, F_B = fault_entries(fault)
     xs = split(start.x)
     return _episode_loop(
-        env, act, memory, params, F_A, F_B, xs, policy.period, clip, record, key
+        env, act, memory, params, F_A, F_B, xs, policy.period, clip, record, key, summed
     )
 
 
@@ -273,7 +296,7 @@ def _move_last(x, batched):
 
 
 @functools.cache
-def _batch_last_episode(env, policy, clip, record, levels=()):
+def _batch_last_episode(env, policy, clip, record, summed, levels=()):
     """The episode of a :func:`batch_last` policy with ``levels`` ``vmap`` axes laid
     out last: a ``custom_vmap`` of ``(policy_params, fault, x0)``.
 
@@ -320,7 +343,9 @@ def _batch_last_episode(env, policy, clip, record, levels=()):
         entries = lambda F: tuple(tuple(F[i, j] for j in range(n)) for i in range(n))  # noqa: E731
         F_A, F_B = entries(fault.F_A), entries(fault.F_B)
         params = env.system.nominal_params
-        return _episode_loop(env, act, (), params, F_A, F_B, xs, 1, clip, record)
+        return _episode_loop(
+            env, act, (), params, F_A, F_B, xs, 1, clip, record, summed=summed
+        )
 
     batched = jax.custom_batching.custom_vmap(episode)
 
@@ -329,7 +354,9 @@ def _batch_last_episode(env, policy, clip, record, levels=()):
         leaves, tree = jax.tree.flatten((policy_params, fault, x0))
         flags = tuple(jax.tree.leaves(in_batched))
         moved = tree.unflatten(map(_move_last, leaves, flags))
-        deeper = _batch_last_episode(env, policy, clip, record, (*levels, flags))
+        deeper = _batch_last_episode(
+            env, policy, clip, record, summed, (*levels, flags)
+        )
         out = deeper(*moved)
         out = jax.tree.map(lambda y: jnp.moveaxis(y, -1, 0), out)
         return out, jax.tree.map(lambda _: True, out)
@@ -370,6 +397,27 @@ def rollout(
     return Trajectory(join(xs), join(us), join(xs_next), reward, valid)
 
 
+def rollout_with_sum(
+    env: Env,
+    policy: AnyPolicy,
+    policy_params: PolicyParams,
+    fault: Fault,
+    x0: jax.Array,
+    summed: StepSum,
+    params: Params | None = None,
+    *,
+    clip: bool = True,
+    key: jax.Array | None = None,
+) -> tuple[Trajectory, Any]:
+    """``(trajectory, sum)``: :func:`rollout`'s episode, and ``summed`` added over its
+    steps in the scan's carry. Where only the sum is used, XLA drops the recorded
+    trajectory, and nothing of ``(T, ...)`` is written."""
+    carry, (xs, us, xs_next, reward, valid) = _scan_episode(
+        env, policy, policy_params, params, fault, x0, clip, _record_steps, key, summed
+    )
+    return Trajectory(join(xs), join(us), join(xs_next), reward, valid), carry[-1]
+
+
 # Deliberately the same arguments as rollout(): the two public ways to run an episode,
 # one keeping the trajectory and one only its return.
 def episode_return(
@@ -389,7 +437,7 @@ def episode_return(
     trajectory: what evaluation over thousands of faults needs. ``diverged`` says the
     state hit ``env.state_bound`` (an unstable closed loop) or became NaN.
     """
-    (*_, total, hit), _ = _scan_episode(
+    (*_, total, hit, _), _ = _scan_episode(
         env, policy, policy_params, params, fault, x0, clip, _record_nothing, key
     )
     return total, hit

@@ -18,6 +18,7 @@ from jaxtransfer import Fault, _linalg, linearize, make
 from jaxtransfer.control import linear_feedback
 from jaxtransfer.control.lqr import lqr, lqr_stabilising
 from jaxtransfer.env import TWO_PI, initial_states, mod_2pi
+from jaxtransfer.experiments import adaptation
 from jaxtransfer.rollout import episode_return, rollout
 from jaxtransfer.systems import NAMES
 from jaxtransfer.systems._trig import cos, sin
@@ -153,6 +154,61 @@ def test_stages_computed_once_agree_with_the_repeated_ones(preset, monkeypatch):
     for a, b in zip(steps, ref_steps, strict=True):
         b = np.asarray(b, np.float64)
         np.testing.assert_allclose(a, b, rtol=0, atol=per_step * np.abs(b).max())
+
+
+@pytest.mark.parametrize(
+    "name, preset, dither",
+    [
+        ("temperature", "clean", 0.0),
+        ("spring_mass", "paper", 0.0),
+        ("pendulum", "clean", 0.1),
+        ("cartpole", "paper", 0.0),
+        ("spacecraft", "clean", 0.1),
+    ],
+)
+def test_buffer_fits_summed_in_the_carry_are_numpys_least_squares(name, preset, dither):
+    """The target fit sums its normal equations over the buffer's steps in the
+    rollout's carry (``rollout_with_sum``) instead of reading the recorded rows: the
+    same least squares as NumPy's ``lstsq`` of those rows (float64), to the float32
+    round-off in which the carry's and the recorded states may differ; the residual
+    likewise, from the sums. The paper's bang-bang gains (R = 1e-5) excite ``u``;
+    a dither the rest."""
+    env = make(name, preset)
+    n, m = env.system.state_dim, env.system.action_dim
+    A, B = linearize(env.system)
+    K = lqr(A, B, env.Q, env.R)[0]
+    source = adaptation.source_model(env, linear_feedback, K, initial_states(env, 2))
+    x0s = initial_states(env, 3, seed=5)
+    faults = _faults(n, 3)
+    keys = jax.vmap(lambda i: adaptation.dither_keys(0, 3, i))(jnp.arange(3))
+
+    def one(fault, excitation):
+        return adaptation.adapt(
+            env,
+            linear_feedback,
+            K,
+            source,
+            fault,
+            x0s,
+            dither=dither,
+            excitation_keys=excitation,
+        )
+
+    adapted = jax.jit(jax.vmap(one))(faults, keys)
+    for i in range(3):
+        t = jax.tree.map(lambda a: np.asarray(a[i], np.float64), adapted.buffer)
+        valid = t.valid.reshape(-1) > 0
+        Z = np.concatenate([t.x, t.u], -1).reshape(-1, n + m)[valid]
+        Y = t.x_next.reshape(-1, n)[valid]
+        P_T = np.linalg.lstsq(Z, Y, rcond=None)[0]
+        assert np.linalg.matrix_rank(Z) == n + m == int(adapted.fit.rank[i])
+        A_ref, B_ref = (P_T[:n].T - np.eye(n)) / env.dt, P_T[n:].T / env.dt
+        for ours, ref in ((adapted.A_t_hat[i], A_ref), (adapted.B_t_hat[i], B_ref)):
+            scale = np.abs(ref).max() * np.linalg.cond(Z) * 1e-6
+            np.testing.assert_allclose(ours, ref, rtol=0, atol=scale)
+        residual = np.sqrt(np.mean((Y - Z @ P_T) ** 2))
+        floor = 1e-6 * np.sqrt(np.mean(Y**2))  # below it, float32 rounding
+        assert abs(float(adapted.fit.residual[i]) - residual) <= 1e-3 * residual + floor
 
 
 def test_small_linear_algebra_matches_numpy():

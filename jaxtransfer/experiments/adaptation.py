@@ -12,6 +12,7 @@ transform twice, from the true fault (``known``) and from the estimate
 Pure functions of pytrees: ``jit`` and ``vmap`` them over faults (and over seeds).
 """
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -20,18 +21,28 @@ import jax.numpy as jnp
 from jaxtransfer._linalg import matmul
 from jaxtransfer.env import Env, held_out_states, initial_states, sample_initial_states
 from jaxtransfer.faults import Fault, no_fault
-from jaxtransfer.identify import FitDiagnostics, estimate_fault, fit_linear_core
+from jaxtransfer.identify import (
+    FitDiagnostics,
+    add_rows,
+    estimate_fault,
+    fit_linear_core,
+    fit_normal_equations,
+    no_rows,
+    normal_equations,
+)
 from jaxtransfer.rollout import (
     AnyPolicy,
     PolicyParams,
     StatefulPolicy,
+    StepSum,
     Trajectory,
     as_stateful,
     episode_keys,
     flatten_episodes,
     rollout,
+    rollout_with_sum,
 )
-from jaxtransfer.systems.base import linearize
+from jaxtransfer.systems.base import linearize, split
 from jaxtransfer.transform import Transform, mismatch_operator, transform_from_fault
 
 
@@ -256,6 +267,18 @@ class Adaptation(NamedTuple):
         }
 
 
+@functools.cache
+def _fit_sums(n: int, m: int) -> StepSum:
+    """The target fit's :class:`~jaxtransfer.identify.NormalEquations`, summed over
+    each buffer episode's steps in the rollout's carry (no rows are written)."""
+    return StepSum(
+        zeros=lambda shape: no_rows(n + m, n, shape),
+        add=lambda sums, xs, us, xs_next, valid: add_rows(
+            sums, xs + us, xs_next, valid
+        ),
+    )
+
+
 def adapt(
     env: Env,
     policy: AnyPolicy,
@@ -281,23 +304,33 @@ def adapt(
     (a rank-deficient buffer), so the transforms built from it stay finite.
     """
     A_t, B_t = matmul(fault.F_A, source.A), matmul(fault.F_B, source.B)
-    buffer = episodes(
-        env, policy, policy_params, fault, x0s_buffer, clip=clip, keys=keys
-    )
+    summed = _fit_sums(*B_t.shape)
+
+    def buffer_episodes(policy, excitation_keys=None):  # (E_b, T, ...) and the sums
+        def run(x0, key, excitation):
+            params = (
+                policy_params if excitation is None else (policy_params, excitation)
+            )
+            return rollout_with_sum(
+                env, policy, params, fault, x0, summed, clip=clip, key=key
+            )
+
+        return jax.vmap(run)(x0s_buffer, keys, excitation_keys)
+
+    buffer, sums = buffer_episodes(policy)
     buffer_returns = None
     if dither:
         limit = env.action_limit if clip else jnp.inf
         excited = dithered(policy, dither * env.action_limit, limit)
-        run = lambda x0, key, excitation: rollout(  # noqa: E731
-            env, excited, (policy_params, excitation), fault, x0, clip=clip, key=key
-        )
         undithered = buffer
-        buffer = jax.vmap(run)(x0s_buffer, keys, excitation_keys)
+        buffer, sums = buffer_episodes(excited, excitation_keys)
         buffer_returns = (buffer.reward.sum(-1), undithered.reward.sum(-1))
     if steps:
         taken = jnp.cumsum(buffer.valid.reshape(-1)).reshape(buffer.valid.shape)
         buffer = buffer._replace(valid=buffer.valid & (taken <= steps))
-    A_t_hat, B_t_hat, fit = fit_linear_core(*flatten_episodes(buffer), env.dt)
+        columns = split(buffer.x) + split(buffer.u)
+        sums = normal_equations(columns, split(buffer.x_next), buffer.valid)
+    A_t_hat, B_t_hat, fit = fit_normal_equations(sums, env.dt, A_t.dtype)
     estimated = estimate_fault(source.A_hat, source.B_hat, A_t_hat, B_t_hat)
     finite = jnp.all(jnp.isfinite(estimated.F_A)) & jnp.all(jnp.isfinite(estimated.F_B))
     nominal = no_fault(env.system.state_dim)
