@@ -207,9 +207,10 @@ def stages(name: str, preset: str, faults: int, repeats: int) -> dict:
     from jaxtransfer.control.lqr import lqr_stabilising
     from jaxtransfer.experiments import SweepConfig
     from jaxtransfer.experiments import lqr as lqr_experiment
+    from jaxtransfer.experiments.adaptation import fit_sums
     from jaxtransfer.experiments.runner import chunk_evaluator, sweep_faults
-    from jaxtransfer.identify import estimate_fault, fit_linear_core
-    from jaxtransfer.rollout import episode_return, flatten_episodes, rollout
+    from jaxtransfer.identify import estimate_fault, fit_normal_equations
+    from jaxtransfer.rollout import episode_return, rollout_with_sum
     from jaxtransfer.transform import Transform, mismatch_operator, transform_from_fault
 
     config = SweepConfig(
@@ -227,11 +228,14 @@ def stages(name: str, preset: str, faults: int, repeats: int) -> dict:
     buffer = context["x0s_buffer"][: config.buffer_episodes]
     vmap = jax.vmap
 
-    def buffer_rollouts(f):
-        return vmap(lambda x0: rollout(env, linear_feedback, K_s, f, x0))(buffer)
+    summed = fit_sums(*source.B.shape)
 
-    def fit(runs):
-        return fit_linear_core(*flatten_episodes(runs), env.dt)
+    def buffer_rollouts(f):  # the fit's sums, as adapt() keeps them (no rows)
+        run = lambda x0: rollout_with_sum(env, linear_feedback, K_s, f, x0, summed)  # noqa: E731
+        return vmap(run)(buffer)[1]
+
+    def fit(sums):
+        return fit_normal_equations(sums, env.dt)
 
     def transforms(f, A_t_hat, B_t_hat):
         est = estimate_fault(source.A_hat, source.B_hat, A_t_hat, B_t_hat)
@@ -277,8 +281,8 @@ def stages(name: str, preset: str, faults: int, repeats: int) -> dict:
 
     load_start = load()
     result = {}
-    runs, _, result["buffer_rollouts"] = timed(buffer_rollouts, fault_batch)
-    (A_t_hat, B_t_hat, _), _, result["fit"] = timed(fit, runs)
+    sums, _, result["buffer_rollouts"] = timed(buffer_rollouts, fault_batch)
+    (A_t_hat, B_t_hat, _), _, result["fit"] = timed(fit, sums)
     (known, identified), _, result["transforms"] = timed(
         transforms, fault_batch, A_t_hat, B_t_hat
     )

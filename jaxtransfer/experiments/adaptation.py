@@ -268,9 +268,11 @@ class Adaptation(NamedTuple):
 
 
 @functools.cache
-def _fit_sums(n: int, m: int) -> StepSum:
-    """The target fit's :class:`~jaxtransfer.identify.NormalEquations`, summed over
-    each buffer episode's steps in the rollout's carry (no rows are written)."""
+def fit_sums(n: int, m: int) -> StepSum:
+    """The target fit's :class:`~jaxtransfer.identify.NormalEquations` of ``n``
+    states and ``m`` inputs, summed over each buffer episode's steps in the rollout's
+    carry (no rows are written). Cached: one object per shape, as the batch-last
+    episodes are cached on it."""
     return StepSum(
         zeros=lambda shape: no_rows(n + m, n, shape),
         add=lambda sums, xs, us, xs_next, valid: add_rows(
@@ -304,7 +306,7 @@ def adapt(
     (a rank-deficient buffer), so the transforms built from it stay finite.
     """
     A_t, B_t = matmul(fault.F_A, source.A), matmul(fault.F_B, source.B)
-    summed = _fit_sums(*B_t.shape)
+    summed = fit_sums(*B_t.shape)
 
     def buffer_episodes(policy, excitation_keys=None):  # (E_b, T, ...) and the sums
         def run(x0, key, excitation):
