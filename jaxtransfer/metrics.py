@@ -20,6 +20,8 @@ controller and summary. With ``J(pi)`` a policy's mean evaluation return on ``P_
   between two variants resample the same faults for both (paired).
 """
 
+import functools
+
 import numpy as np
 
 REL_TOL = 0.01
@@ -119,10 +121,15 @@ def first_reach(curve, steps, threshold):
     return step, reached
 
 
+@functools.lru_cache(maxsize=1)
 def _resample(count: int, seed: int) -> np.ndarray:
-    """``(BOOTSTRAP_SAMPLES, count)`` indices drawn with replacement."""
+    """``(BOOTSTRAP_SAMPLES, count)`` indices drawn with replacement, read-only. The
+    last draw is kept (16 kB a fault): a summary resamples the same faults for many
+    statistics."""
     rng = np.random.default_rng(seed)
-    return rng.integers(0, count, size=(BOOTSTRAP_SAMPLES, count))
+    indices = rng.integers(0, count, size=(BOOTSTRAP_SAMPLES, count))
+    indices.flags.writeable = False
+    return indices
 
 
 def _quantile(draws: np.ndarray, q: float, axis: int = -1):
@@ -157,11 +164,34 @@ def rate(flags, seed: int = 0) -> dict:
     flags = np.asarray(flags, bool)
     if flags.size == 0:
         return {"rate": None, "ci": None, "count": 0}
+    # The bootstrap's means, as counts: the same numbers as np.mean of the 0/1 draws.
+    draws = np.count_nonzero(flags[_resample(flags.size, seed)], axis=-1) / flags.size
     return {
         "rate": float(flags.mean()),
-        "ci": bootstrap_interval(flags, seed=seed),
+        "ci": _interval(draws),
         "count": int(flags.size),
     }
+
+
+def _bootstrap_medians(values: np.ndarray, seed: int) -> np.ndarray:
+    """``(BOOTSTRAP_SAMPLES,)`` medians of the resamples of ``values: (N,)``, the
+    numbers ``np.median`` gives on each, from counts of the sorted values: each
+    resample's middle order statistics are where its cumulative counts pass ``N /
+    2`` (twice as fast as partitioning every resample)."""
+    count = values.size
+    order = np.argsort(values, kind="stable")
+    rank = np.empty(count, np.int64)
+    rank[order] = np.arange(count)
+    draws = rank[_resample(count, seed)]
+    samples = draws.shape[0]
+    draws += (np.arange(samples) * count)[:, None]
+    counts = np.bincount(draws.ravel(), minlength=samples * count)
+    cumulative = np.cumsum(counts.reshape(samples, count), axis=1)
+    sorted_values = values[order]
+    upper = sorted_values[(cumulative <= count // 2).sum(1)]
+    if count % 2:
+        return upper
+    return (sorted_values[(cumulative <= count // 2 - 1).sum(1)] + upper) / 2
 
 
 def median(values, seed: int = 0) -> dict:
@@ -172,7 +202,7 @@ def median(values, seed: int = 0) -> dict:
         return {"median": None, "ci": None, "count": 0}
     return {
         "median": float(np.median(values)),
-        "ci": bootstrap_interval(values, np.median, seed),
+        "ci": _interval(_bootstrap_medians(values, seed)),
         "count": int(values.size),
     }
 

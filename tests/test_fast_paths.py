@@ -1,7 +1,8 @@
 """The performance paths agree with the straightforward ones they replace.
 
 Component-wise steps, the batch-last rollout layout, the vector field computed once a
-stage, the vectorised sin/cos, the exact mod 2 pi, and the unrolled small linear
+stage, the buffer fits summed in the rollouts' carry, the vectorised sin/cos, the exact
+mod 2 pi, and the unrolled small linear
 algebra (inverse, least squares, Jacobi eigen, Routh-Hurwitz, closed-form
 pseudo-inverse): each against ``jnp``/NumPy/SciPy or the path it replaces.
 """
@@ -158,21 +159,16 @@ def test_stages_computed_once_agree_with_the_repeated_ones(preset, monkeypatch):
 
 @pytest.mark.parametrize(
     "name, preset, dither",
-    [
-        ("temperature", "clean", 0.0),
-        ("spring_mass", "paper", 0.0),
-        ("pendulum", "clean", 0.1),
-        ("cartpole", "paper", 0.0),
-        ("spacecraft", "clean", 0.1),
-    ],
+    [("pendulum", "clean", 0.1), ("cartpole", "paper", 0.0)],
 )
 def test_buffer_fits_summed_in_the_carry_are_numpys_least_squares(name, preset, dither):
     """The target fit sums its normal equations over the buffer's steps in the
     rollout's carry (``rollout_with_sum``) instead of reading the recorded rows: the
     same least squares as NumPy's ``lstsq`` of those rows (float64), to the float32
     round-off in which the carry's and the recorded states may differ; the residual
-    likewise, from the sums. The paper's bang-bang gains (R = 1e-5) excite ``u``;
-    a dither the rest."""
+    likewise, from the sums. Both integrators, and both rollout paths: the paper's
+    bang-bang gains (R = 1e-5) excite ``u`` of a batch-last linear feedback, a dither
+    (a stateful policy) the rest. (Several inputs: tests/test_identify.py.)"""
     env = make(name, preset)
     n, m = env.system.state_dim, env.system.action_dim
     A, B = linearize(env.system)

@@ -11,10 +11,13 @@ from hypothesis import strategies as st
 from jaxtransfer import linearize, make, no_fault
 from jaxtransfer.env import initial_states
 from jaxtransfer.identify import (
+    add_rows,
     estimate_fault,
     fit_linear,
     fit_linear_batched,
+    fit_normal_equations,
     gcv_keep,
+    no_rows,
     structural_rank,
 )
 from jaxtransfer.rollout import noise_keys, rollout
@@ -37,6 +40,41 @@ def test_recovers_A_B_exactly_from_noise_free_data(n, m, seed):
     np.testing.assert_allclose(A_hat, A, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(B_hat, B, rtol=1e-4, atol=1e-4)
     assert int(info.rank) == n + m and float(info.residual) < 1e-6
+
+
+@pytest.mark.parametrize("n, m", [(2, 1), (4, 1), (10, 4)])
+def test_sums_added_step_by_step_fit_numpys_least_squares(n, m):
+    """``add_rows`` in a scan's carry (as a rollout keeps a buffer's sums, up to the
+    spacecraft's n + m = 14, where the eigendecomposition is LAPACK's) and
+    ``fit_normal_equations`` give NumPy's ``lstsq`` of the same float32 rows, masked
+    rows left out, and its RMS residual (three draws a shape)."""
+    T, dt = 60, 0.1
+
+    def add(sums, row):
+        x_t, u_t, y_t, v = row
+        return add_rows(sums, tuple(x_t) + tuple(u_t), tuple(y_t), v), None
+
+    fit = jax.jit(
+        lambda rows: fit_normal_equations(
+            jax.lax.scan(add, no_rows(n + m, n), rows)[0], dt
+        )
+    )
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        A, B = rng.normal(size=(n, n)), rng.normal(size=(n, m))
+        x, u, x_next = (a.astype(np.float32) for a in euler_data(A, B, T, dt, rng))
+        x_next += rng.normal(scale=1e-3, size=x_next.shape).astype(np.float32)
+        valid = rng.random(T) < 0.8
+        valid[: 2 * (n + m)] = True
+        A_hat, B_hat, info = fit((x, u, x_next, valid))
+        Z = np.concatenate([x, u], 1).astype(np.float64)[valid]
+        Y = x_next.astype(np.float64)[valid]
+        P_T = np.linalg.lstsq(Z, Y, rcond=None)[0]
+        np.testing.assert_allclose(A_hat, (P_T[:n].T - np.eye(n)) / dt, 1e-5, 1e-5)
+        np.testing.assert_allclose(B_hat, P_T[n:].T / dt, 1e-5, 1e-5)
+        assert int(info.rank) == n + m
+        residual = np.sqrt(np.mean((Y - Z @ P_T) ** 2))
+        np.testing.assert_allclose(float(info.residual), residual, rtol=1e-3)
 
 
 def test_mask_ignores_padded_rows():

@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxtransfer import metrics
 from jaxtransfer.metrics import EXCLUDED, HARMFUL, POSITIVE, TIE
@@ -109,3 +111,26 @@ def test_median_ignores_non_finite_entries_and_reports_empty_samples():
         "ci": None,
         "count": 0,
     }
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.integers(1, 300),
+    st.integers(0, 2**31 - 1),
+    st.sampled_from([0.0, 1.0, 2.0]),
+)
+def test_median_and_rate_intervals_are_the_plain_bootstrap(size, seed, rounding):
+    """The intervals computed from counts (``metrics.median``'s sorted counts, and
+    ``metrics.rate``'s counts of the resampled flags) are exactly the percentile
+    bootstrap of ``np.median`` and ``np.mean`` over the same resamples, ties and odd
+    sizes included (``rounding`` makes ties)."""
+    rng = np.random.default_rng(seed)
+    values = rng.normal(size=size)
+    if rounding:
+        values = np.round(values * rounding) / rounding
+    resamples = values[metrics._resample(size, seed)]
+    ci = metrics._interval(np.median(resamples, axis=-1))
+    assert metrics.median(values, seed)["ci"] == ci
+    flags = values > 0
+    ci = metrics._interval(np.mean(flags[metrics._resample(size, seed)], axis=-1))
+    assert metrics.rate(flags, seed)["ci"] == ci
