@@ -100,8 +100,8 @@ def add_rows(sums: NormalEquations, z, y, mask) -> NormalEquations:
 def normal_equations(z, y, mask) -> NormalEquations:
     """The sums over rows of any shape ``rows`` (``(T,)``, ``(E, T)``): ``z``, ``y``
     ``p`` and ``n`` arrays ``rows``, the columns of ``[x, u]`` and ``x_next``;
-    ``mask: rows`` bool. Episodes are summed without flattening them (a reshape of a
-    rollout's batch-last output would copy it)."""
+    ``mask: rows`` bool. (Recorded rows of a rollout cost a float64 copy in the
+    reduction's layout: a buffer that needs no rows sums in the carry instead.)"""
     axes = tuple(range(-jnp.ndim(mask), 0))
     with jax.enable_x64(True):
         rows = _products(z, y, jnp.asarray(mask, jnp.float64))
@@ -143,9 +143,11 @@ def fit_normal_equations(sums: NormalEquations, dt, dtype=jnp.float32):
     entry summed over its axes first); no checks, jit/vmap-safe.
 
     Without the rows, each target's squared residual is ``y^T y - 2 p^T c + p^T G p``
-    (``p``, ``c`` its columns of ``P^T`` and ``Z^T Y``): it keeps the float64
-    round-off of ``y^T y`` summed over the steps, a floor of about ``1e-7`` of the
-    RMS of ``x_next`` after the square root, the float32 data's own precision.
+    (``p``, ``c`` its columns of ``P^T`` and ``Z^T Y``), with the float64 round-off
+    of ``y^T y`` summed over the steps. Summed in a rollout's carry, the states may
+    differ from the recorded ones by an ulp, and a small residual may differ from the
+    recorded rows' by a few percent (4 % once, at 1e-4 of the RMS of ``x_next``, on a
+    dithered pendulum buffer in one run of the test suite).
     """
     n = len(sums.squares)
     with jax.enable_x64(True):

@@ -165,8 +165,8 @@ def test_buffer_fits_summed_in_the_carry_are_numpys_least_squares(name, preset, 
     """The target fit sums its normal equations over the buffer's steps in the
     rollout's carry (``rollout_with_sum``) instead of reading the recorded rows: the
     same least squares as NumPy's ``lstsq`` of those rows (float64), to the float32
-    round-off in which the carry's and the recorded states may differ; the residual
-    likewise, from the sums. Both integrators, and both rollout paths: the paper's
+    round-off in which the carry's and the recorded states may differ (the residual
+    from sums: tests/test_identify.py). Both integrators, and both rollout paths: the paper's
     bang-bang gains (R = 1e-5) excite ``u`` of a batch-last linear feedback, a dither
     (a stateful policy) the rest. (Several inputs: tests/test_identify.py.)"""
     env = make(name, preset)
@@ -202,9 +202,6 @@ def test_buffer_fits_summed_in_the_carry_are_numpys_least_squares(name, preset, 
         for ours, ref in ((adapted.A_t_hat[i], A_ref), (adapted.B_t_hat[i], B_ref)):
             scale = np.abs(ref).max() * np.linalg.cond(Z) * 1e-6
             np.testing.assert_allclose(ours, ref, rtol=0, atol=scale)
-        residual = np.sqrt(np.mean((Y - Z @ P_T) ** 2))
-        floor = 1e-6 * np.sqrt(np.mean(Y**2))  # below it, float32 rounding
-        assert abs(float(adapted.fit.residual[i]) - residual) <= 1e-3 * residual + floor
 
 
 def test_small_linear_algebra_matches_numpy():
