@@ -159,16 +159,38 @@ def bootstrap_interval(values, statistic=np.mean, seed: int = 0) -> list[float] 
     return _interval(draws)
 
 
+_COUNT_ROWS = 16
+"""Resamples counted per block of :func:`_resample_counts` before one transposed copy."""
+_MEDIAN_BLOCK = 64
+"""Sorted values per block of :func:`_bootstrap_medians`' two-level search."""
+
+
+@functools.lru_cache(maxsize=2)
+def _resample_counts(count: int, seed: int) -> np.ndarray:
+    """``(count, BOOTSTRAP_SAMPLES)`` float32: how often each resample of
+    :func:`_resample` draws each value, read-only. Integers up to ``count`` (exact in
+    float32 below ``2**24``), so sums of them are exact in any order. Two are kept: a
+    summary alternates between all faults and a subset."""
+    indices = _resample(count, seed)
+    counts = np.empty((count, BOOTSTRAP_SAMPLES), np.float32)
+    for start in range(0, BOOTSTRAP_SAMPLES, _COUNT_ROWS):  # bincounts in cache
+        rows = indices[start : start + _COUNT_ROWS]
+        block = np.stack([np.bincount(row, minlength=count) for row in rows])
+        counts[:, start : start + len(rows)] = block.T
+    counts.flags.writeable = False
+    return counts
+
+
 def rate(flags, seed: int = 0) -> dict:
     """``{"rate", "ci", "count"}`` of a boolean sample ``flags: (N,)``."""
     flags = np.asarray(flags, bool)
     if flags.size == 0:
         return {"rate": None, "ci": None, "count": 0}
-    # The bootstrap's means, as counts: the same numbers as np.mean of the 0/1 draws.
-    draws = np.count_nonzero(flags[_resample(flags.size, seed)], axis=-1) / flags.size
+    # The bootstrap's means, as exact counts: the numbers np.mean of the 0/1 draws gives.
+    hits = flags.astype(np.float32) @ _resample_counts(flags.size, seed)
     return {
         "rate": float(flags.mean()),
-        "ci": _interval(draws),
+        "ci": _interval(hits.astype(np.float64) / flags.size),
         "count": int(flags.size),
     }
 
@@ -176,22 +198,29 @@ def rate(flags, seed: int = 0) -> dict:
 def _bootstrap_medians(values: np.ndarray, seed: int) -> np.ndarray:
     """``(BOOTSTRAP_SAMPLES,)`` medians of the resamples of ``values: (N,)``, the
     numbers ``np.median`` gives on each, from counts of the sorted values: each
-    resample's middle order statistics are where its cumulative counts pass ``N /
-    2`` (twice as fast as partitioning every resample)."""
+    resample's middle order statistics are where its cumulative counts pass ``N / 2``,
+    found in blocks of :data:`_MEDIAN_BLOCK` sorted values, then within one block."""
     count = values.size
     order = np.argsort(values, kind="stable")
-    rank = np.empty(count, np.int64)
-    rank[order] = np.arange(count)
-    draws = rank[_resample(count, seed)]
-    samples = draws.shape[0]
-    draws += (np.arange(samples) * count)[:, None]
-    counts = np.bincount(draws.ravel(), minlength=samples * count)
-    cumulative = np.cumsum(counts.reshape(samples, count), axis=1)
     sorted_values = values[order]
-    upper = sorted_values[(cumulative <= count // 2).sum(1)]
+    counts = _resample_counts(count, seed)[order]  # (N, B), by sorted value
+    pad = -count % _MEDIAN_BLOCK
+    counts = np.concatenate([counts, np.zeros((pad, counts.shape[1]), counts.dtype)])
+    counts = counts.reshape(-1, _MEDIAN_BLOCK, counts.shape[1])  # (blocks, block, B)
+    through_block = np.cumsum(counts.sum(1), axis=0)  # (blocks, B)
+    resamples = np.arange(counts.shape[2])
+
+    def order_statistic(k: int) -> np.ndarray:
+        """``(B,)`` each resample's ``k``-th smallest value (from 0)."""
+        block = (through_block <= k).sum(0)  # the block where the count passes k
+        before = np.where(block > 0, through_block[block - 1, resamples], 0)
+        within = before[:, None] + np.cumsum(counts[block, :, resamples], axis=1)
+        return sorted_values[block * _MEDIAN_BLOCK + (within <= k).sum(1)]
+
+    upper = order_statistic(count // 2)
     if count % 2:
         return upper
-    return (sorted_values[(cumulative <= count // 2 - 1).sum(1)] + upper) / 2
+    return (order_statistic(count // 2 - 1) + upper) / 2
 
 
 def median(values, seed: int = 0) -> dict:

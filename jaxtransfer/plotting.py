@@ -230,17 +230,21 @@ def _plot_outcomes(folder: Path, sweeps: dict) -> Path:
             and k[8:] not in ("source", "oracle", "source_nominal")
         ]
         centres = np.arange(len(deployed))
+        shares = [
+            metrics.outcome_rates(
+                metrics.outcomes(
+                    _means(arrays, name),
+                    _means(arrays, "source"),
+                    arrays[f"diverged_{name}"],
+                    arrays["diverged_source"],
+                )
+            )
+            for name in deployed
+        ]
         for offset, (outcome, color) in zip((-0.27, 0.0, 0.27), OUTCOMES, strict=True):
             rates, lows, highs = [], [], []
-            for name in deployed:
-                entry = metrics.outcome_rates(
-                    metrics.outcomes(
-                        _means(arrays, name),
-                        _means(arrays, "source"),
-                        arrays[f"diverged_{name}"],
-                        arrays["diverged_source"],
-                    )
-                )[outcome]
+            for share in shares:
+                entry = share[outcome]
                 rates.append(entry["rate"] or 0.0)
                 low, high = entry["ci"] or (0.0, 0.0)
                 lows.append(rates[-1] - low)

@@ -120,16 +120,19 @@ def test_median_ignores_non_finite_entries_and_reports_empty_samples():
     st.sampled_from([0.0, 1.0, 2.0]),
 )
 def test_median_and_rate_intervals_are_the_plain_bootstrap(size, seed, rounding):
-    """The intervals computed from counts (``metrics.median``'s sorted counts, and
-    ``metrics.rate``'s counts of the resampled flags) are exactly the percentile
-    bootstrap of ``np.median`` and ``np.mean`` over the same resamples, ties and odd
-    sizes included (``rounding`` makes ties)."""
+    """The intervals computed from each resample's counts of each value (the medians'
+    two-level search over the sorted values' cumulative counts, the rates' exact sums
+    of counts) are exactly the percentile bootstrap of ``np.median`` and ``np.mean``
+    over the same resamples, ties, odd sizes and partial blocks included (``rounding``
+    makes ties)."""
     rng = np.random.default_rng(seed)
     values = rng.normal(size=size)
     if rounding:
         values = np.round(values * rounding) / rounding
     resamples = values[metrics._resample(size, seed)]
-    ci = metrics._interval(np.median(resamples, axis=-1))
+    medians = np.median(resamples, axis=-1)
+    np.testing.assert_array_equal(metrics._bootstrap_medians(values, seed), medians)
+    ci = metrics._interval(medians)
     assert metrics.median(values, seed)["ci"] == ci
     flags = values > 0
     ci = metrics._interval(np.mean(flags[metrics._resample(size, seed)], axis=-1))
