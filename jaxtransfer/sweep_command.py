@@ -3,6 +3,7 @@ and controller from the parsed options, run in this process, over hosts or in lo
 worker processes, then the figures and the output folder's ``README.md``."""
 
 import argparse
+import concurrent.futures
 import contextlib
 import dataclasses
 import os
@@ -72,7 +73,6 @@ def sweep(args: argparse.Namespace, command: str) -> None:
     import jax
 
     from jaxtransfer import _io, faults
-    from jaxtransfer.experiments import run_sweep
     from jaxtransfer.experiments.runner import check_out, record_out
     from jaxtransfer.experiments.summary import (
         fine_tuning_table,
@@ -128,8 +128,7 @@ def sweep(args: argparse.Namespace, command: str) -> None:
             process = dict(
                 process_index=jax.process_index(), process_count=jax.process_count()
             )
-        for config in configs:
-            run_sweep(config, out, **process)
+        _run_pipelined(configs, out, process)
         if args.worker is not None or process["process_index"] != 0:
             return
     paths = [out / c.system / c.controller / "arrays.npz" for c in configs]
@@ -152,6 +151,22 @@ def sweep(args: argparse.Namespace, command: str) -> None:
         f"`jaxtransfer plot {out}`.\n\n{table}",
     )
     print(table)
+
+
+def _run_pipelined(configs: list, out: Path, process: dict) -> None:
+    """``run_sweep`` each config in turn while a thread prepares the later ones in
+    order (``runner.prepare``: each context computed, each chunk program traced and
+    compiled): Python's tracing and XLA's compile then overlap the chunks' compute."""
+    from jaxtransfer.experiments import run_sweep
+    from jaxtransfer.experiments.runner import prepare
+
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        ahead = [pool.submit(prepare, config, out) for config in configs]
+        try:
+            for config, prepared in zip(configs, ahead, strict=True):
+                run_sweep(config, out, prepared=prepared.result(), **process)
+        finally:  # an error or interrupt: no more preparing (the current one ends)
+            pool.shutdown(cancel_futures=True)
 
 
 def _run_workers(

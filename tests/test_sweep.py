@@ -129,6 +129,25 @@ def test_a_finished_sweep_is_summarised_again_not_recomputed(tmp_path, monkeypat
             run_sweep(config, tmp_path, progress_fn=None)
 
 
+def test_a_sweep_prepared_ahead_gives_the_same_arrays(tmp_path):
+    """A sweep prepared ahead (its context computed and its chunk program compiled,
+    as the CLI prepares the next sweep while one computes) gives the arrays of one
+    that prepares itself; a finished sweep needs no preparing, and a preparation
+    made under other settings is refused."""
+    from jaxtransfer.experiments.runner import prepare
+
+    run_sweep(_config(), tmp_path / "itself", progress_fn=None)
+    prepared = prepare(_config(), tmp_path / "ahead")
+    run_sweep(_config(), tmp_path / "ahead", progress_fn=None, prepared=prepared)
+    ours, ref = _arrays(tmp_path / "ahead"), _arrays(tmp_path / "itself")
+    assert set(ours) == set(ref)
+    for key in ref:
+        np.testing.assert_array_equal(ours[key], ref[key], err_msg=key)
+    assert prepare(_config(), tmp_path / "ahead") is None
+    with pytest.raises(ValueError, match="other settings"):
+        run_sweep(_config(seed=1), tmp_path / "other", prepared=prepared)
+
+
 def test_corrupt_chunk_is_a_clear_error(tmp_path):
     run_sweep(_config(faults=4), tmp_path, progress_fn=None)
     chunk = tmp_path / "spring_mass" / "lqr" / "chunks" / "chunk_00000.npz"

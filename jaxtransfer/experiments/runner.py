@@ -12,7 +12,9 @@ finished chunk atomically to ``<out>/<system>/<controller>/chunks/``, skips chun
 already on disk (so rerunning an interrupted command resumes it), reports progress,
 and at the end concatenates the per-fault arrays into ``arrays.npz`` (and the table
 ``faults.csv``) and summarises them in ``summary.json``. Several processes (hosts)
-sharing ``out`` split the chunks.
+sharing ``out`` split the chunks. :func:`prepare` does a sweep's work before its first
+chunk (the context, tracing and compile) ahead, so that the CLI overlaps it with the
+previous sweep's chunks.
 """
 
 import dataclasses
@@ -24,6 +26,7 @@ import time
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -213,6 +216,45 @@ def _sharded(tree, devices: int):
     return jax.device_put(tree, sharding)
 
 
+def _chunk_inputs(faults: Fault, i: int, config: SweepConfig) -> tuple[int, tuple]:
+    """``(count, (faults, indices))``: chunk ``i``'s fault count and its inputs,
+    padded to ``config.chunk_size`` with the last fault (one compiled shape for every
+    chunk) and placed on ``config.devices`` devices."""
+    size, total = config.chunk_size, faults.F_A.shape[0]
+    chunk = jax.tree.map(lambda a: a[i * size : (i + 1) * size], faults)
+    count = chunk.F_A.shape[0]
+    padded = jax.tree.map(
+        lambda a: np.concatenate([a, np.repeat(a[-1:], size - count, 0)]), chunk
+    )
+    indices = np.minimum(np.arange(i * size, (i + 1) * size), total - 1)
+    return count, _sharded((padded, indices.astype(np.int32)), config.devices)
+
+
+class Prepared(NamedTuple):
+    """What :func:`prepare` computed ahead of a sweep: its settings' fingerprint and
+    the controller's context (the chunk program is compiled into JAX's caches)."""
+
+    fingerprint: str
+    context: dict
+
+
+def prepare(config: SweepConfig, out: Path) -> Prepared | None:
+    """The context of ``config``'s sweep under ``out``, with its chunk program traced
+    and compiled, for :func:`run_sweep`; ``None`` when the sweep finished earlier
+    under the same settings. Run in a thread while another sweep computes its
+    chunks, the tracing and XLA's compile overlap that computation."""
+    env = tasks.make(config.system, config.preset)
+    faults = sweep_faults(config)
+    folder = Path(out) / config.system / config.controller
+    finished = {"fingerprint": config.fingerprint(), "fault_sha256": _digest(faults)}
+    if _finished(folder, finished) is not None:
+        return None
+    context = controller(config.controller).context(env, config, folder)
+    _, inputs = _chunk_inputs(faults, 0, config)
+    chunk_evaluator(env, config).lower(context, *inputs).compile()
+    return Prepared(config.fingerprint(), context)
+
+
 def print_progress(
     label: str, done: int, total: int, faults_done: int, faults: int, elapsed: float
 ) -> None:
@@ -246,6 +288,7 @@ def run_sweep(
     process_count: int = 1,
     poll_s: float = 5.0,
     wait_s: float = 6 * 3600.0,
+    prepared: Prepared | None = None,
 ) -> dict | None:
     """Run (or resume) one sweep; returns its summary and writes arrays and summary.
 
@@ -264,10 +307,16 @@ def run_sweep(
     chunk files (polling every ``poll_s`` s, for at most ``wait_s`` s) and writes the
     arrays and summary; the others return ``None`` once their share is on disk.
 
+    ``prepared``: :func:`prepare`'s result for this ``config`` (``None``: the context
+    is computed, and the chunk program compiled, when a chunk first needs them).
+
     Raises:
         ChunkError: for a corrupt or foreign chunk file.
         TimeoutError: when other processes' chunks are still missing after ``wait_s``.
+        ValueError: for a ``prepared`` made under other settings.
     """
+    if prepared is not None and prepared.fingerprint != config.fingerprint():
+        raise ValueError("prepared was made for a sweep under other settings")
     if not 0 <= process_index < process_count:
         raise ValueError(
             f"process_index must be in [0, {process_count}), got {process_index}"
@@ -297,7 +346,7 @@ def run_sweep(
         _io.write_atomic(folder / "summary.json", json.dumps(summary, indent=1) + "\n")
         return summary
     evaluate_chunk = chunk_evaluator(env, config)
-    context = None
+    context = None if prepared is None else prepared.context
     size = config.chunk_size
     n_chunks = -(-total // size)
     t0 = time.perf_counter()
@@ -320,11 +369,7 @@ def run_sweep(
         else:
             if context is None:
                 context = experiment.context(env, config, folder)
-            padded = jax.tree.map(
-                lambda a: np.concatenate([a, np.repeat(a[-1:], size - count, 0)]), chunk
-            )
-            indices = np.minimum(np.arange(i * size, (i + 1) * size), total - 1)
-            inputs = _sharded((padded, indices.astype(np.int32)), config.devices)
+            _, inputs = _chunk_inputs(faults, i, config)
             label = f"{config.system}/{config.controller} chunk {i + 1}/{n_chunks}"
             progress.start_chunk(None if progress_fn is None else label)
             start = time.perf_counter()
