@@ -216,10 +216,10 @@ def _sharded(tree, devices: int):
     return jax.device_put(tree, sharding)
 
 
-def _chunk_inputs(faults: Fault, i: int, config: SweepConfig) -> tuple[int, tuple]:
-    """``(count, (faults, indices))``: chunk ``i``'s fault count and its inputs,
-    padded to ``config.chunk_size`` with the last fault (one compiled shape for every
-    chunk) and placed on ``config.devices`` devices."""
+def _chunk_inputs(faults: Fault, i: int, config: SweepConfig) -> tuple:
+    """``(faults, indices)``: chunk ``i``'s inputs, padded to ``config.chunk_size``
+    with the last fault (one compiled shape for every chunk) and placed on
+    ``config.devices`` devices."""
     size, total = config.chunk_size, faults.F_A.shape[0]
     chunk = jax.tree.map(lambda a: a[i * size : (i + 1) * size], faults)
     count = chunk.F_A.shape[0]
@@ -227,7 +227,7 @@ def _chunk_inputs(faults: Fault, i: int, config: SweepConfig) -> tuple[int, tupl
         lambda a: np.concatenate([a, np.repeat(a[-1:], size - count, 0)]), chunk
     )
     indices = np.minimum(np.arange(i * size, (i + 1) * size), total - 1)
-    return count, _sharded((padded, indices.astype(np.int32)), config.devices)
+    return _sharded((padded, indices.astype(np.int32)), config.devices)
 
 
 class Prepared(NamedTuple):
@@ -250,7 +250,7 @@ def prepare(config: SweepConfig, out: Path) -> Prepared | None:
     if _finished(folder, finished) is not None:
         return None
     context = controller(config.controller).context(env, config, folder)
-    _, inputs = _chunk_inputs(faults, 0, config)
+    inputs = _chunk_inputs(faults, 0, config)
     chunk_evaluator(env, config).lower(context, *inputs).compile()
     return Prepared(config.fingerprint(), context)
 
@@ -369,7 +369,7 @@ def run_sweep(
         else:
             if context is None:
                 context = experiment.context(env, config, folder)
-            _, inputs = _chunk_inputs(faults, i, config)
+            inputs = _chunk_inputs(faults, i, config)
             label = f"{config.system}/{config.controller} chunk {i + 1}/{n_chunks}"
             progress.start_chunk(None if progress_fn is None else label)
             start = time.perf_counter()
