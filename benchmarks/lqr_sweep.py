@@ -75,23 +75,27 @@ def warm_runs(
     faults_list, systems, chunk, tmp: Path, episode_scales=(), episode_faults=4096
 ) -> dict:
     """Warm ``run_sweep`` times, in a fresh process: each setting run once to compile,
-    then again into another folder (timed). ``episode_scales``: the spring registered
-    with its episode this many times longer, on ``episode_faults`` faults."""
+    then again into another folder (timed; ``chunks_s``: the chunks' compute in it,
+    by faults, so the rest is the runner's). ``episode_scales``: the spring
+    registered with its episode this many times longer, on ``episode_faults``
+    faults."""
     code = f"""
 import dataclasses, json, sys, time
 from pathlib import Path
 from jaxtransfer import tasks
 from jaxtransfer.experiments import SweepConfig, run_sweep
-out = Path({str(tmp)!r}); result = {{"faults": {{}}, "episode_length": {{}}}}
+out = Path({str(tmp)!r})
+result = {{"faults": {{}}, "chunks_s": {{}}, "episode_length": {{}}}}
 def timed(configs, label):
     for c in configs: run_sweep(c, out / ("compile_" + label), progress_fn=None)
     start = time.perf_counter()
-    for c in configs: run_sweep(c, out / ("warm_" + label), progress_fn=None)
-    return round(time.perf_counter() - start, 3)
+    summaries = [run_sweep(c, out / ("warm_" + label), progress_fn=None) for c in configs]
+    chunks = sum(s["chunk_compute_s"]["total"] for s in summaries)
+    return round(time.perf_counter() - start, 3), round(chunks, 3)
 for faults in {list(faults_list)!r}:
     configs = [SweepConfig(system=s, controller="lqr", faults=faults, chunk_size=min(faults, {chunk}),
                preset="clean", strategy="none") for s in {list(systems)!r}]
-    result["faults"][faults] = timed(configs, f"f{{faults}}")
+    result["faults"][faults], result["chunks_s"][faults] = timed(configs, f"f{{faults}}")
 system, settings = tasks._lookup("spring_mass")
 for scale in {list(episode_scales)!r}:
     name = f"spring_mass_x{{scale}}"
@@ -100,7 +104,7 @@ for scale in {list(episode_scales)!r}:
                        dataclasses.replace(settings, episode_length=settings.episode_length * scale))
     c = SweepConfig(system=name, controller="lqr", faults={episode_faults}, chunk_size=min({episode_faults}, {chunk}),
                     preset="clean", strategy="none")
-    result["episode_length"][settings.episode_length * scale] = timed([c], name)
+    result["episode_length"][settings.episode_length * scale] = timed([c], name)[0]
 print(json.dumps(result))
 """
     load_start = load()
@@ -135,7 +139,10 @@ def end_to_end(args, tmp: Path, env: dict) -> dict:
     )
     warm = warm_runs([args.faults], args.systems, 512, tmp / "warm")
     result["warm"] = figure(
-        warm["faults"][str(args.faults)], warm["load_start"], warm["load_end"]
+        warm["faults"][str(args.faults)],
+        warm["load_start"],
+        warm["load_end"],
+        chunks_s=warm["chunks_s"][str(args.faults)],
     )
     result["warm"]["what"] = "run_sweep of the same configs, second run in one process"
     return result

@@ -297,7 +297,8 @@ def target_warm(results):
     verdict = met(warm["s"], 5, higher=False)
     if verdict == "not met":
         verdict += f" ({_slowest_stage(lqr)})"
-    return f"{_size(lqr)}: warm {seconds(warm)} {stamp(lqr)}", _lqr_verdict(
+    chunks = f", of which chunks {warm['chunks_s']} s" if "chunks_s" in warm else ""
+    return f"{_size(lqr)}: warm {seconds(warm)}{chunks} {stamp(lqr)}", _lqr_verdict(
         lqr, verdict
     )
 
