@@ -216,6 +216,21 @@ def _sharded(tree, devices: int):
     return jax.device_put(tree, sharding)
 
 
+def _sweep_state(config: SweepConfig, out: Path) -> tuple:
+    """``(env, faults, folder, stored)``: ``config``'s task, faults and folder under
+    ``out``, and the ``summary.json`` of a sweep there that finished under the same
+    settings and faults (else ``None``)."""
+    env = tasks.make(config.system, config.preset)
+    faults = sweep_faults(config)
+    folder = Path(out) / config.system / config.controller
+    return env, faults, folder, _finished(folder, _fingerprints(config, faults))
+
+
+def _fingerprints(config: SweepConfig, faults: Fault) -> dict:
+    """What a finished sweep's ``summary.json`` records as ``finished``."""
+    return {"fingerprint": config.fingerprint(), "fault_sha256": _digest(faults)}
+
+
 def _chunk_inputs(faults: Fault, i: int, config: SweepConfig) -> tuple:
     """``(faults, indices)``: chunk ``i``'s inputs, padded to ``config.chunk_size``
     with the last fault (one compiled shape for every chunk) and placed on
@@ -243,11 +258,8 @@ def prepare(config: SweepConfig, out: Path) -> Prepared | None:
     and compiled, for :func:`run_sweep`; ``None`` when the sweep finished earlier
     under the same settings. Run in a thread while another sweep computes its
     chunks, the tracing and XLA's compile overlap that computation."""
-    env = tasks.make(config.system, config.preset)
-    faults = sweep_faults(config)
-    folder = Path(out) / config.system / config.controller
-    finished = {"fingerprint": config.fingerprint(), "fault_sha256": _digest(faults)}
-    if _finished(folder, finished) is not None:
+    env, faults, folder, stored = _sweep_state(config, out)
+    if stored is not None:
         return None
     context = controller(config.controller).context(env, config, folder)
     inputs = _chunk_inputs(faults, 0, config)
@@ -322,13 +334,9 @@ def run_sweep(
             f"process_index must be in [0, {process_count}), got {process_index}"
         )
     experiment = controller(config.controller)
-    env = tasks.make(config.system, config.preset)
-    faults = sweep_faults(config)
+    env, faults, folder, stored = _sweep_state(config, out)
     magnitude = np.asarray(fault_families.magnitude(faults))
     total = faults.F_A.shape[0]
-    folder = Path(out) / config.system / config.controller
-    finished = {"fingerprint": config.fingerprint(), "fault_sha256": _digest(faults)}
-    stored = _finished(folder, finished)
     if stored is not None:
         if progress_fn is not None:
             print(
@@ -419,7 +427,7 @@ def run_sweep(
         "config": dataclasses.asdict(config),
         "wall_time_s": round(time.perf_counter() - t0, 2),
         "chunk_compute_s": _compute_seconds(seconds.values()),
-        "finished": finished,
+        "finished": _fingerprints(config, faults),
     }
     _io.write_atomic(folder / "summary.json", json.dumps(summary, indent=1) + "\n")
     return summary
