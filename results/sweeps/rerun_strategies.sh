@@ -209,3 +209,15 @@ $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc --predi
 # shellcheck disable=SC2046  # the gate's options
 sweep "${MPC[@]}" $(gate $S/gate_tuning_mpc_per_fault/tuning.json) \
     --out $S/safe_adaptation_mpc_per_fault/rotation_scale_random
+# 13. Step 12 on the paper preset (whole-plan execution, no clip on the transformed
+# action): its seed-1 tuning sweep, its gate, and the seed-0 evaluation under it.
+MPC_PAPER=("${MPC[@]}" --preset paper --workers 2)
+sweep "${MPC_PAPER[@]}" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
+    --out $S/gate_tuning_mpc_paper/rotation_scale_random_buffer1
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc \
+    $S/gate_tuning_mpc_paper
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc --predictive \
+    $S/gate_tuning_mpc_paper
+# shellcheck disable=SC2046  # the gate's options
+sweep "${MPC_PAPER[@]}" $(gate $S/gate_tuning_mpc_paper/tuning.json) \
+    --out $S/safe_adaptation_mpc_paper/rotation_scale_random
