@@ -221,3 +221,19 @@ $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc --predi
 # shellcheck disable=SC2046  # the gate's options
 sweep "${MPC_PAPER[@]}" $(gate $S/gate_tuning_mpc_paper/tuning.json) \
     --out $S/safe_adaptation_mpc_paper/rotation_scale_random
+# 14. PPO on the paper preset, the same design: each fault's own states, a one-episode
+# buffer, the rotations (1024 faults a cell), its own gate tuned on seed 1's PPO
+# sweeps. The fine-tunes run at 2 % of the paper's budget (1-2 updates), since these
+# sweeps measure the strategies, not RL (about 6 min each at commit 578207e).
+PPO_PAPER=(--system $TWO --controller ppo --preset paper --faults 1024 \
+    --buffer-episodes 1 --family rotation_scale_random --finetune-budget-scale 0.02 \
+    --chunk-size 256 --states-per-fault true --workers 2)
+sweep "${PPO_PAPER[@]}" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
+    --out $S/gate_tuning_ppo_paper/rotation_scale_random_buffer1
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo \
+    $S/gate_tuning_ppo_paper
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo --predictive \
+    $S/gate_tuning_ppo_paper
+# shellcheck disable=SC2046  # the gate's options
+sweep "${PPO_PAPER[@]}" $(gate $S/gate_tuning_ppo_paper/tuning.json) \
+    --out $S/safe_adaptation_ppo_paper/rotation_scale_random
