@@ -210,7 +210,8 @@ $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc --predi
 sweep "${MPC[@]}" $(gate $S/gate_tuning_mpc_per_fault/tuning.json) \
     --out $S/safe_adaptation_mpc_per_fault/rotation_scale_random
 # 13. Step 12 on the paper preset (whole-plan execution, no clip on the transformed
-# action): its seed-1 tuning sweep, its gate, and the seed-0 evaluation under it.
+# action): its seed-1 tuning sweep, its gate, and the seed-0 evaluation under it
+# (about 8 min each at commit 578207e).
 MPC_PAPER=("${MPC[@]}" --preset paper --workers 2)
 sweep "${MPC_PAPER[@]}" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
     --out $S/gate_tuning_mpc_paper/rotation_scale_random_buffer1
@@ -224,16 +225,22 @@ sweep "${MPC_PAPER[@]}" $(gate $S/gate_tuning_mpc_paper/tuning.json) \
 # 14. PPO on the paper preset, the same design: each fault's own states, a one-episode
 # buffer, the rotations (1024 faults a cell), its own gate tuned on seed 1's PPO
 # sweeps. The fine-tunes run at 2 % of the paper's budget (1-2 updates), since these
-# sweeps measure the strategies, not RL (about 6 min each at commit 578207e).
-PPO_PAPER=(--system $TWO --controller ppo --preset paper --faults 1024 \
-    --buffer-episodes 1 --family rotation_scale_random --finetune-budget-scale 0.02 \
-    --chunk-size 256 --states-per-fault true --workers 2)
-sweep "${PPO_PAPER[@]}" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
-    --out $S/gate_tuning_ppo_paper/rotation_scale_random_buffer1
-$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo \
-    $S/gate_tuning_ppo_paper
-$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo --predictive \
-    $S/gate_tuning_ppo_paper
-# shellcheck disable=SC2046  # the gate's options
-sweep "${PPO_PAPER[@]}" $(gate $S/gate_tuning_ppo_paper/tuning.json) \
-    --out $S/safe_adaptation_ppo_paper/rotation_scale_random
+# sweeps measure the strategies, not RL (about 6-7 min each at commits 578207e to
+# 70a082d). 15. The same on the clean preset.
+PPO_DESIGN=(--system $TWO --controller ppo --faults 1024 --buffer-episodes 1 \
+    --family rotation_scale_random --finetune-budget-scale 0.02 --chunk-size 256 \
+    --states-per-fault true --workers 2)
+ppo_cells() {  # ppo_cells TUNING_FOLDER EVALUATION_FOLDER SETTINGS...
+    local tuning=$1 evaluation=$2
+    shift 2
+    sweep "${PPO_DESIGN[@]}" "$@" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
+        --out "$tuning/rotation_scale_random_buffer1"
+    $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo "$tuning"
+    $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo \
+        --predictive "$tuning"
+    # shellcheck disable=SC2046  # the gate's options
+    sweep "${PPO_DESIGN[@]}" "$@" $(gate "$tuning/tuning.json") \
+        --out "$evaluation/rotation_scale_random"
+}
+ppo_cells $S/gate_tuning_ppo_paper $S/safe_adaptation_ppo_paper --preset paper
+ppo_cells $S/gate_tuning_ppo_per_fault $S/safe_adaptation_ppo_per_fault
