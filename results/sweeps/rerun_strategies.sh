@@ -193,6 +193,20 @@ sweep "${SPACECRAFT[@]}" --controller lqr --faults 1024 \
 # docs/safety.md recommends there).
 tuned_cells $S/gate_tuning_noisy_per_fault $S/safe_adaptation_noisy_per_fault \
     --preset noisy --states-per-fault true --fit-rcond gcv  # 16 min at commit 836db9e
+rotation_cells() {  # rotation_cells CONTROLLER TUNING_FOLDER EVALUATION_FOLDER SETTINGS...
+    # Seed 1's tuning sweep on the rotations, the gate tuned on it (both kinds), and
+    # the seed-0 evaluation under that gate.
+    local controller=$1 tuning=$2 evaluation=$3
+    shift 3
+    sweep "$@" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
+        --out "$tuning/rotation_scale_random_buffer1"
+    $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller "$controller" \
+        "$tuning"
+    $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller "$controller" \
+        --predictive "$tuning"
+    # shellcheck disable=SC2046  # the gate's options
+    sweep "$@" $(gate "$tuning/tuning.json") --out "$evaluation/rotation_scale_random"
+}
 # 12. MPC with each fault's own states: the seed-1 tuning sweep on the rotations (a
 # one-episode buffer, 1024 faults a cell as in step 5), its gate tuned on the MPC
 # sweeps alone, and the seed-0 evaluation under it. Each sweep took about 1.7 h before
@@ -200,47 +214,21 @@ tuned_cells $S/gate_tuning_noisy_per_fault $S/safe_adaptation_noisy_per_fault \
 # other work (the pendulum's chunks of 128 faults about 10 min each).
 MPC=(--system $TWO --controller mpc --faults 1024 --buffer-episodes 1 \
     --family rotation_scale_random --chunk-size 128 --states-per-fault true)
-sweep "${MPC[@]}" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
-    --out $S/gate_tuning_mpc_per_fault/rotation_scale_random_buffer1
-$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc \
-    $S/gate_tuning_mpc_per_fault
-$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc --predictive \
-    $S/gate_tuning_mpc_per_fault
-# shellcheck disable=SC2046  # the gate's options
-sweep "${MPC[@]}" $(gate $S/gate_tuning_mpc_per_fault/tuning.json) \
-    --out $S/safe_adaptation_mpc_per_fault/rotation_scale_random
+rotation_cells mpc $S/gate_tuning_mpc_per_fault $S/safe_adaptation_mpc_per_fault \
+    "${MPC[@]}"
 # 13. Step 12 on the paper preset (whole-plan execution, no clip on the transformed
-# action): its seed-1 tuning sweep, its gate, and the seed-0 evaluation under it
-# (about 8 min each at commit 578207e).
-MPC_PAPER=("${MPC[@]}" --preset paper --workers 2)
-sweep "${MPC_PAPER[@]}" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
-    --out $S/gate_tuning_mpc_paper/rotation_scale_random_buffer1
-$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc \
-    $S/gate_tuning_mpc_paper
-$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc --predictive \
-    $S/gate_tuning_mpc_paper
-# shellcheck disable=SC2046  # the gate's options
-sweep "${MPC_PAPER[@]}" $(gate $S/gate_tuning_mpc_paper/tuning.json) \
-    --out $S/safe_adaptation_mpc_paper/rotation_scale_random
+# action), in two workers (about 8 min a sweep at commit 578207e).
+rotation_cells mpc $S/gate_tuning_mpc_paper $S/safe_adaptation_mpc_paper "${MPC[@]}" \
+    --preset paper --workers 2
 # 14. PPO on the paper preset, the same design: each fault's own states, a one-episode
 # buffer, the rotations (1024 faults a cell), its own gate tuned on seed 1's PPO
 # sweeps. The fine-tunes run at 2 % of the paper's budget (1-2 updates), since these
-# sweeps measure the strategies, not RL (about 6-7 min each at commits 578207e to
+# sweeps measure the strategies, not RL (about 6-7 min a sweep at commits 578207e to
 # 70a082d). 15. The same on the clean preset.
-PPO_DESIGN=(--system $TWO --controller ppo --faults 1024 --buffer-episodes 1 \
+PPO=(--system $TWO --controller ppo --faults 1024 --buffer-episodes 1 \
     --family rotation_scale_random --finetune-budget-scale 0.02 --chunk-size 256 \
     --states-per-fault true --workers 2)
-ppo_cells() {  # ppo_cells TUNING_FOLDER EVALUATION_FOLDER SETTINGS...
-    local tuning=$1 evaluation=$2
-    shift 2
-    sweep "${PPO_DESIGN[@]}" "$@" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
-        --out "$tuning/rotation_scale_random_buffer1"
-    $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo "$tuning"
-    $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo \
-        --predictive "$tuning"
-    # shellcheck disable=SC2046  # the gate's options
-    sweep "${PPO_DESIGN[@]}" "$@" $(gate "$tuning/tuning.json") \
-        --out "$evaluation/rotation_scale_random"
-}
-ppo_cells $S/gate_tuning_ppo_paper $S/safe_adaptation_ppo_paper --preset paper
-ppo_cells $S/gate_tuning_ppo_per_fault $S/safe_adaptation_ppo_per_fault
+rotation_cells ppo $S/gate_tuning_ppo_paper $S/safe_adaptation_ppo_paper "${PPO[@]}" \
+    --preset paper
+rotation_cells ppo $S/gate_tuning_ppo_per_fault $S/safe_adaptation_ppo_per_fault \
+    "${PPO[@]}"
