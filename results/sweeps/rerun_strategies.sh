@@ -232,3 +232,9 @@ rotation_cells ppo $S/gate_tuning_ppo_paper $S/safe_adaptation_ppo_paper "${PPO[
     --preset paper
 rotation_cells ppo $S/gate_tuning_ppo_per_fault $S/safe_adaptation_ppo_per_fault \
     "${PPO[@]}"
+# 16. Step 15's evaluation on fresh faults (seed 2) under step 14's gate (margin 0.75,
+# width 1.75): the clean preset's seed-1 margin of 0 missed the harm target on seed 0
+# (docs/safety.md, "Under PPO on the clean preset"). About 7 min at commit a1d4e08.
+# shellcheck disable=SC2046  # the gate's options
+sweep "${PPO[@]}" --seed 2 $(gate $S/gate_tuning_ppo_paper/tuning.json) \
+    --out $S/ppo_gate_check/rotation_scale_random_seed2
