@@ -238,3 +238,12 @@ rotation_cells ppo $S/gate_tuning_ppo_per_fault $S/safe_adaptation_ppo_per_fault
 # shellcheck disable=SC2046  # the gate's options
 sweep "${PPO[@]}" --seed 2 $(gate $S/gate_tuning_ppo_paper/tuning.json) \
     --out $S/ppo_gate_check/rotation_scale_random_seed2
+# 17. Steps 13's and 14's evaluations on fresh faults (seed 2) under their own gates
+# (about 7 min each at commits 66c1709 and 10f0a29).
+# shellcheck disable=SC2046  # the gate's options
+sweep "${MPC[@]}" --preset paper --workers 2 --seed 2 \
+    $(gate $S/gate_tuning_mpc_paper/tuning.json) \
+    --out $S/mpc_gate_check/rotation_scale_random_paper_seed2
+# shellcheck disable=SC2046
+sweep "${PPO[@]}" --preset paper --seed 2 $(gate $S/gate_tuning_ppo_paper/tuning.json) \
+    --out $S/ppo_gate_check/rotation_scale_random_paper_seed2
