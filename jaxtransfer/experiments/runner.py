@@ -216,19 +216,30 @@ def _sharded(tree, devices: int):
     return jax.device_put(tree, sharding)
 
 
-def _sweep_state(config: SweepConfig, out: Path) -> tuple:
-    """``(env, faults, folder, stored)``: ``config``'s task, faults and folder under
-    ``out``, and the ``summary.json`` of a sweep there that finished under the same
-    settings and faults (else ``None``)."""
-    env = tasks.make(config.system, config.preset)
+class _SweepState(NamedTuple):
+    """A sweep's task, faults and folder; ``finished``, what its ``summary.json``
+    records once done; ``stored``, the ``summary.json`` of a sweep in ``folder``
+    that finished under the same settings and faults (else ``None``)."""
+
+    env: Env
+    faults: Fault
+    folder: Path
+    finished: dict
+    stored: dict | None
+
+
+def _sweep_state(config: SweepConfig, out: Path) -> _SweepState:
+    """``config``'s :class:`_SweepState` under ``out``."""
     faults = sweep_faults(config)
     folder = Path(out) / config.system / config.controller
-    return env, faults, folder, _finished(folder, _fingerprints(config, faults))
-
-
-def _fingerprints(config: SweepConfig, faults: Fault) -> dict:
-    """What a finished sweep's ``summary.json`` records as ``finished``."""
-    return {"fingerprint": config.fingerprint(), "fault_sha256": _digest(faults)}
+    finished = {"fingerprint": config.fingerprint(), "fault_sha256": _digest(faults)}
+    return _SweepState(
+        tasks.make(config.system, config.preset),
+        faults,
+        folder,
+        finished,
+        _finished(folder, finished),
+    )
 
 
 def _chunk_inputs(faults: Fault, i: int, config: SweepConfig) -> tuple:
@@ -258,7 +269,7 @@ def prepare(config: SweepConfig, out: Path) -> Prepared | None:
     and compiled, for :func:`run_sweep`; ``None`` when the sweep finished earlier
     under the same settings. Run in a thread while another sweep computes its
     chunks, the tracing and XLA's compile overlap that computation."""
-    env, faults, folder, stored = _sweep_state(config, out)
+    env, faults, folder, _, stored = _sweep_state(config, out)
     if stored is not None:
         return None
     context = controller(config.controller).context(env, config, folder)
@@ -334,7 +345,7 @@ def run_sweep(
             f"process_index must be in [0, {process_count}), got {process_index}"
         )
     experiment = controller(config.controller)
-    env, faults, folder, stored = _sweep_state(config, out)
+    env, faults, folder, finished, stored = _sweep_state(config, out)
     magnitude = np.asarray(fault_families.magnitude(faults))
     total = faults.F_A.shape[0]
     if stored is not None:
@@ -427,7 +438,7 @@ def run_sweep(
         "config": dataclasses.asdict(config),
         "wall_time_s": round(time.perf_counter() - t0, 2),
         "chunk_compute_s": _compute_seconds(seconds.values()),
-        "finished": _fingerprints(config, faults),
+        "finished": finished,
     }
     _io.write_atomic(folder / "summary.json", json.dumps(summary, indent=1) + "\n")
     return summary
