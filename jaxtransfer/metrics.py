@@ -195,6 +195,27 @@ def rate(flags, seed: int = 0) -> dict:
     }
 
 
+def binomial_upper(hits: int, count: int, confidence: float) -> float:
+    """The exact (Clopper-Pearson) one-sided upper bound, at ``confidence``, of a rate
+    seen as ``hits`` of ``count``: the ``p`` at which ``P(X <= hits) = 1 -
+    confidence`` for ``X ~ Binomial(count, p)`` (1 where ``hits == count``), found by
+    bisection in float64."""
+    if not 0 <= hits <= count or count < 1:
+        raise ValueError(f"need 0 <= hits <= count and count >= 1, got {hits}, {count}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    if hits == count:
+        return 1.0
+    j = np.arange(hits + 1, dtype=np.float64)
+    log_choose = np.concatenate([[0.0], np.cumsum(np.log((count - j[1:] + 1) / j[1:]))])
+    low, high = 0.0, 1.0
+    for _ in range(64):
+        p = (low + high) / 2
+        cdf = np.exp(log_choose + j * np.log(p) + (count - j) * np.log1p(-p)).sum()
+        low, high = (p, high) if cdf > 1.0 - confidence else (low, p)
+    return high
+
+
 def _bootstrap_medians(values: np.ndarray, seed: int) -> np.ndarray:
     """``(BOOTSTRAP_SAMPLES,)`` medians of the resamples of ``values: (N,)``, the
     numbers ``np.median`` gives on each, from counts of the sorted values: each

@@ -137,3 +137,31 @@ def test_median_and_rate_intervals_are_the_plain_bootstrap(size, seed, rounding)
     flags = values > 0
     ci = metrics._interval(np.mean(flags[metrics._resample(size, seed)], axis=-1))
     assert metrics.rate(flags, seed)["ci"] == ci
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    count=st.integers(1, 5000),
+    share=st.floats(0.0, 1.0),
+    confidence=st.floats(0.5, 0.999),
+)
+def test_binomial_upper_is_the_clopper_pearson_bound(count, share, confidence):
+    """Against SciPy's beta quantile, the bound's closed form."""
+    import scipy.stats
+
+    hits = int(share * count)
+    expected = (
+        1.0
+        if hits == count
+        else scipy.stats.beta.ppf(confidence, hits + 1, count - hits)
+    )
+    assert abs(metrics.binomial_upper(hits, count, confidence) - expected) < 1e-9
+
+
+def test_binomial_upper_without_hits_and_bad_input():
+    # No hits: (1 - p)^n = 1 - confidence.
+    bound = metrics.binomial_upper(0, 1024, 0.9)
+    assert abs(bound - (1.0 - 0.1 ** (1 / 1024))) < 1e-12
+    for hits, count, confidence in [(3, 2, 0.9), (0, 0, 0.9), (1, 10, 1.0)]:
+        with pytest.raises(ValueError):
+            metrics.binomial_upper(hits, count, confidence)

@@ -452,6 +452,56 @@ def test_the_report_on_hand_made_arrays():
     assert out["forecasts"]["plain"]["coverage"]["rate"] == 1.0
 
 
+def test_tune_with_confidence_takes_the_margin_whose_harm_bound_meets_the_target(
+    tmp_path,
+):
+    """1000 hand-made faults, one candidate forecast at gain z (spread 1) over pi_s:
+    two harmful ones at z = 0.6, which the gate takes below margin 0.5, the rest
+    positive at z = 10. 2 / 1000 meets 0.5 % at margin 0, but its upper bound at 90 %
+    does not, so the confidence rule needs margin 0.5 (0 / 1000)."""
+    from jaxtransfer.experiments.safety import tune
+
+    N, K, E = 1000, 4, 2
+    z = np.full(N, 10.0)
+    z[:2] = 0.6
+    realised = np.where(z < 1.0, -12.0, -5.0)
+    spread = np.array([-2.0, 2.0, -2.0, 2.0])  # var 4 over K = 4 states: sigma 1
+    source = np.full((N, K), -10.0)
+    arrays = {
+        "returns_source": np.full((N, E), -10.0),
+        "diverged_source": np.zeros(N, bool),
+        "forecast_source": source.mean(1),
+        "forecast_source_returns": source,
+        "forecast_source_draws": np.full((N, 2), -10.0),
+        "returns_transfer_identified": np.repeat(realised[:, None], E, 1),
+        "diverged_transfer_identified": np.zeros(N, bool),
+        "forecast_plain": -10.0 + z,
+        "forecast_plain_returns": -10.0 + z[:, None] + spread,
+        "forecast_plain_draws": np.repeat(-10.0 + z[:, None], 2, 1),
+        "forecast_plain_low": -10.0 + z - 1.0,
+        "forecast_plain_high": -10.0 + z + 1.0,
+        "selected_choice": np.zeros(N, np.int32),  # replaced by each margin's gate
+    }
+    path = tmp_path / "arrays.npz"
+    np.savez(path, **arrays)
+    assert tune([path])["margin"] == 0.0
+    out = tune([path], confidence=0.9)
+    assert out["margin"] == 0.5 and out["confidence"] == 0.9
+    bounds = {m: b[str(path)] for m, b in out["harm_bound_by_margin"].items()}
+    assert bounds[0.25] == pytest.approx(metrics.binomial_upper(2, N, 0.9))
+    assert bounds[0.25] > 0.005 >= bounds[0.5]
+
+
+def test_tune_gate_refuses_a_confidence_outside_0_1(tmp_path, capsys):
+    from jaxtransfer.experiments import tune_gate
+
+    with pytest.raises(SystemExit) as exit_:
+        tune_gate.main([str(tmp_path), "--confidence", "1.5"])
+    assert exit_.value.code == 2
+    assert "--confidence must be in (0, 1), got 1.5" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
 def test_buffer_steps_keep_the_first_transitions_and_fit_from_them():
     from jaxtransfer.experiments.adaptation import adapt, source_model
     from jaxtransfer.identify import fit_linear_core

@@ -186,28 +186,48 @@ def coverage_at(arrays: dict, width: float) -> dict[str, float]:
     return out
 
 
-def tune(paths: list[Path], predictive: bool = False) -> dict:
+def tune(
+    paths: list[Path], predictive: bool = False, confidence: float | None = None
+) -> dict:
     """The margin and width on a tuning sweep's ``arrays.npz`` files: the smallest
     margin whose gate (``predictive``: with the spread over the evaluation episodes)
     is harmful on at most :data:`HARM_TARGET` of the faults in every file (from a
     grid; its largest, with ``harm_target_met`` false, where none is), and the width
     whose intervals cover closest to 90 % of the faults over all candidates and files
-    (``coverage``: that mean)."""
+    (``coverage``: that mean). With ``confidence``, the margin is the smallest whose
+    harm's exact upper bound at that confidence
+    (:func:`~jaxtransfer.metrics.binomial_upper`) is within the target in every file,
+    so that a rate measured on a tuning seed's few harmful faults is not taken at
+    face value (``harm_bound_by_margin``: those bounds)."""
     sweeps = {}
     for path in paths:
         with np.load(path) as data:
             sweeps[str(path)] = {k: data[k] for k in data.files}
     margins = np.round(np.arange(0.0, 6.01, 0.25), 2)
-    harms = {
+    rates = {
         float(m): {
-            p: report(a, float(m), predictive=predictive)["selected_vs_source"][
-                "harmful"
-            ]["rate"]
+            p: report(a, float(m), predictive=predictive)["selected_vs_source"]
             for p, a in sweeps.items()
         }
         for m in margins
     }
-    safe = [m for m, h in harms.items() if max(h.values()) <= HARM_TARGET]
+    harms = {
+        m: {p: r["harmful"]["rate"] for p, r in by_file.items()}
+        for m, by_file in rates.items()
+    }
+    if confidence is None:
+        judged = harms
+    else:
+        judged = {
+            m: {
+                p: metrics.binomial_upper(
+                    round(r["harmful"]["rate"] * r["faults"]), r["faults"], confidence
+                )
+                for p, r in by_file.items()
+            }
+            for m, by_file in rates.items()
+        }
+    safe = [m for m, h in judged.items() if max(h.values()) <= HARM_TARGET]
     margin = min(safe) if safe else float(margins[-1])  # target missed: the largest
     widths = np.round(np.arange(0.25, 8.01, 0.05), 2)
     coverage = {
@@ -224,6 +244,11 @@ def tune(paths: list[Path], predictive: bool = False) -> dict:
         "harm_target_met": bool(safe),
         "coverage": coverage[width],
         "harmful_by_margin": harms,
+        **(
+            {}
+            if confidence is None
+            else {"confidence": confidence, "harm_bound_by_margin": judged}
+        ),
         "coverage_by_width": coverage,
         "files": list(sweeps),
     }

@@ -1,9 +1,12 @@
 """Choose the gate's margin and interval width on a tuning sweep's arrays
 (:func:`~jaxtransfer.experiments.safety.tune`) and write ``<folder>/tuning.json``
-(``--predictive``: for ``--gate-predictive``, ``tuning_predictive.json``):
+(``--predictive``: for ``--gate-predictive``, ``tuning_predictive.json``;
+``--confidence C``: the margin whose harm's upper bound at ``C`` meets the target,
+``tuning_confidence<C>.json``):
 
     python -m jaxtransfer.experiments.tune_gate results/sweeps/gate_tuning
     python -m jaxtransfer.experiments.tune_gate --controller mpc FOLDER
+    python -m jaxtransfer.experiments.tune_gate --confidence 0.9 FOLDER
 
 ``folder`` holds sweeps with ``--strategy all`` made on a seed the evaluation faults
 were not drawn with (every ``**/<controller>/arrays.npz`` below it is used; LQR by
@@ -33,14 +36,24 @@ def main(argv: list[str] | None = None) -> None:
         default="lqr",
         help="the controller whose sweeps are read (default lqr)",
     )
+    parser.add_argument(
+        "--confidence",
+        type=float,
+        help="choose the margin by the harm's exact upper bound at this confidence "
+        "(in (0, 1)) instead of its rate; writes tuning[_predictive]_confidence<C>.json",
+    )
     args = parser.parse_args(argv)
+    if args.confidence is not None and not 0.0 < args.confidence < 1.0:
+        parser.error(f"--confidence must be in (0, 1), got {args.confidence}")
     folder = args.folder
     paths = sorted(folder.glob(f"**/{args.controller}/arrays.npz"))
     if not paths:
         parser.error(f"no **/{args.controller}/arrays.npz under {folder}")
-    result = tune(paths, args.predictive)
-    name = "tuning_predictive.json" if args.predictive else "tuning.json"
-    (folder / name).write_text(json.dumps(result, indent=1) + "\n")
+    result = tune(paths, args.predictive, args.confidence)
+    name = "tuning_predictive" if args.predictive else "tuning"
+    if args.confidence is not None:
+        name += f"_confidence{args.confidence:g}"
+    (folder / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
     missed = "" if result["harm_target_met"] else " (no margin meets the harm target)"
     print(
         f"margin {result['margin']}{missed}, width {result['width']} (mean coverage "
