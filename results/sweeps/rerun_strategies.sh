@@ -247,3 +247,35 @@ sweep "${MPC[@]}" --preset paper --workers 2 --seed 2 \
 # shellcheck disable=SC2046
 sweep "${PPO[@]}" --preset paper --seed 2 $(gate $S/gate_tuning_ppo_paper/tuning.json) \
     --out $S/ppo_gate_check/rotation_scale_random_paper_seed2
+# 18. Step 13 on the diagonal family, every single-input system (1024 faults a cell,
+# a one-episode buffer, each fault's own states, two workers; 55 min for the tuning
+# sweep at commit c68fbe8, the temperature's and the cart-pole's plans most of it). Its
+# seed-1 sweep joins the rotations' in gate_tuning_mpc_paper, so that one MPC gate of
+# the paper preset is tuned on both families (docs/safety.md, "Under MPC on the paper
+# preset"): margin 1.75, where the rotations alone gave 0.0. Step 13's evaluations ran
+# under the rotations' gate, before this sweep existed (their own READMEs say so); a
+# rerun of step 13 with this folder present tunes on both families and evaluates the
+# rotations again at 1.75, which docs/safety.md gives re-gated offline.
+DIAGONAL_MPC=(--system $ALL --controller mpc --faults 1024 --buffer-episodes 1 \
+    --family diagonal --chunk-size 128 --states-per-fault true --preset paper --workers 2)
+sweep "${DIAGONAL_MPC[@]}" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
+    --out $S/gate_tuning_mpc_paper/diagonal_buffer1
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc \
+    $S/gate_tuning_mpc_paper
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller mpc --predictive \
+    $S/gate_tuning_mpc_paper
+# shellcheck disable=SC2046  # the gate's options
+sweep "${DIAGONAL_MPC[@]}" $(gate $S/gate_tuning_mpc_paper/tuning.json) \
+    --out $S/safe_adaptation_mpc_paper/diagonal
+# 19. The gate's margin by the harm's upper bound instead of its rate
+# (`tune_gate --confidence`, docs/safety.md "A margin from the harm's upper bound"):
+# offline, on the tuning folders above; each writes tuning_confidence<C>.json.
+for confidence in 0.8 0.9; do
+    for tuned in "mpc gate_tuning_mpc_paper" "mpc gate_tuning_mpc_per_fault" \
+        "ppo gate_tuning_ppo_paper" "ppo gate_tuning_ppo_per_fault" \
+        "lqr gate_tuning_per_fault" "lqr gate_tuning_paper"; do
+        read -r controller folder <<< "$tuned"
+        $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller "$controller" \
+            --confidence $confidence "$S/$folder"
+    done
+done
