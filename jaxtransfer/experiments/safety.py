@@ -186,6 +186,18 @@ def coverage_at(arrays: dict, width: float) -> dict[str, float]:
     return out
 
 
+def harm_count(arrays: dict, margin: float, predictive: bool = False) -> tuple:
+    """``(harmful, faults)``: how many faults the gate at ``margin`` makes harmful,
+    of those not excluded (both diverged), as :func:`report` counts its rate."""
+    episodes = arrays["returns_source"].shape[-1] if predictive else 0
+    J_sel, D_sel = realised(arrays, regate(arrays, margin, 0, episodes))
+    outcome = metrics.outcomes(
+        J_sel, arrays["returns_source"].mean(-1), D_sel, arrays["diverged_source"]
+    )
+    harmful = int(np.sum(outcome == metrics.HARMFUL))
+    return harmful, int(np.sum(outcome != metrics.EXCLUDED))
+
+
 def tune(
     paths: list[Path], predictive: bool = False, confidence: float | None = None
 ) -> dict:
@@ -204,28 +216,16 @@ def tune(
         with np.load(path) as data:
             sweeps[str(path)] = {k: data[k] for k in data.files}
     margins = np.round(np.arange(0.0, 6.01, 0.25), 2)
-    rates = {
-        float(m): {
-            p: report(a, float(m), predictive=predictive)["selected_vs_source"]
-            for p, a in sweeps.items()
-        }
+    counts = {
+        float(m): {p: harm_count(a, float(m), predictive) for p, a in sweeps.items()}
         for m in margins
     }
-    harms = {
-        m: {p: r["harmful"]["rate"] for p, r in by_file.items()}
-        for m, by_file in rates.items()
-    }
-    if confidence is None:
-        judged = harms
-    else:
+    harms = {m: {p: k / n for p, (k, n) in c.items()} for m, c in counts.items()}
+    judged = harms
+    if confidence is not None:
         judged = {
-            m: {
-                p: metrics.binomial_upper(
-                    round(r["harmful"]["rate"] * r["faults"]), r["faults"], confidence
-                )
-                for p, r in by_file.items()
-            }
-            for m, by_file in rates.items()
+            m: {p: metrics.binomial_upper(k, n, confidence) for p, (k, n) in c.items()}
+            for m, c in counts.items()
         }
     safe = [m for m, h in judged.items() if max(h.values()) <= HARM_TARGET]
     margin = min(safe) if safe else float(margins[-1])  # target missed: the largest
