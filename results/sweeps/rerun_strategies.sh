@@ -279,3 +279,26 @@ for confidence in 0.8 0.9; do
             --confidence $confidence "$S/$folder"
     done
 done
+# 20. Step 14 (PPO, paper preset) on the diagonal family, every single-input system
+# (1024 faults a cell, a one-episode buffer, each fault's own states, two workers; the
+# seed-1 sweep 1457 s at commit 03ee428). Its seed-1 sweep joins the rotations' in
+# gate_tuning_ppo_paper, so that the PPO gate of the paper preset is tuned on both
+# families, as step 18 did for MPC; the margins came out as on the rotations alone
+# (0.75 by the rate, 0.5 predictive, 1.5 and 2.25 by the bound at 0.8 and 0.9), so
+# steps 14, 16, 17 and 19 compute what they did before it.
+DIAGONAL_PPO=(--system $ALL --controller ppo --faults 1024 --buffer-episodes 1 \
+    --family diagonal --finetune-budget-scale 0.02 --chunk-size 256 \
+    --states-per-fault true --workers 2)
+sweep "${DIAGONAL_PPO[@]}" --preset paper --seed 1 --gate-margin 0.0 \
+    --forecast-width 0.95 --out $S/gate_tuning_ppo_paper/diagonal_buffer1
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo \
+    $S/gate_tuning_ppo_paper
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo --predictive \
+    $S/gate_tuning_ppo_paper
+for confidence in 0.8 0.9; do
+    $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo \
+        --confidence $confidence $S/gate_tuning_ppo_paper
+done
+# shellcheck disable=SC2046  # the gate's options
+sweep "${DIAGONAL_PPO[@]}" --preset paper $(gate $S/gate_tuning_ppo_paper/tuning.json) \
+    --out $S/safe_adaptation_ppo_paper/diagonal
