@@ -302,3 +302,21 @@ done
 # shellcheck disable=SC2046  # the gate's options
 sweep "${DIAGONAL_PPO[@]}" --preset paper $(gate $S/gate_tuning_ppo_paper/tuning.json) \
     --out $S/safe_adaptation_ppo_paper/diagonal
+# 21. Step 20 on the clean preset (step 15's design; the seed-1 sweep 1524 s at commit
+# c9a26a3). Its seed-1 sweep joins the rotations' in gate_tuning_ppo_per_fault, whose
+# gate then comes out at margin 1.25 (the cart-pole's diagonal faults set it), where
+# the rotations alone gave 0.0: a rerun of step 15 evaluates the rotations at 1.25,
+# which docs/safety.md gives re-gated offline ("Under PPO on the clean preset").
+sweep "${DIAGONAL_PPO[@]}" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
+    --out $S/gate_tuning_ppo_per_fault/diagonal_buffer1
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo \
+    $S/gate_tuning_ppo_per_fault
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo --predictive \
+    $S/gate_tuning_ppo_per_fault
+for confidence in 0.8 0.9; do
+    $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo \
+        --confidence $confidence $S/gate_tuning_ppo_per_fault
+done
+# shellcheck disable=SC2046  # the gate's options
+sweep "${DIAGONAL_PPO[@]}" $(gate $S/gate_tuning_ppo_per_fault/tuning.json) \
+    --out $S/safe_adaptation_ppo_per_fault/diagonal
