@@ -15,8 +15,11 @@
 # states; the paper preset) take about 20 min and 15 min, steps 8 and 9 (5 and 10
 # forecast states) about 6 min each at commit 496cef1, step 10 (the spacecraft with
 # its own states) 14 min and step 11 (the same design under noise) 16 min at 4912304.
-# `DRY=echo bash results/sweeps/rerun_strategies.sh` prints the commands instead. Not covered: the LQR pairs of rotation_scale_random,
-# whose folder also holds MPC sweeps (rerun them as its README says). `--system all`
+# `DRY=echo bash results/sweeps/rerun_strategies.sh` prints the commands instead, each
+# gate read from its committed tuning.json; tests/test_rerun_script.py checks that
+# every sweep command it prints has the settings of its folder's README command. Not
+# covered: the LQR pairs of rotation_scale_random, whose folder also holds MPC sweeps
+# (rerun them as its README says). `--system all`
 # in the older READMEs meant these four systems; it now includes the spacecraft.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -52,7 +55,8 @@ for folder in $S/gate_tuning $S/gate_tuning_noisy; do
 done
 $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --predictive $S/gate_tuning
 gate() {  # --gate-margin and --forecast-width from a tuning.json
-    if [ -n "$DRY" ]; then echo "--gate-margin <margin of $1> --forecast-width <width>"
+    if [ -n "$DRY" ] && [ ! -f "$1" ]; then
+        echo "--gate-margin <margin of $1> --forecast-width <width>"
     else "$BIN/python" -c "import json, sys; t = json.load(open(sys.argv[1]));
 print('--gate-margin', t['margin'], '--forecast-width', t['width'])" "$1"; fi
 }
@@ -286,37 +290,29 @@ done
 # families, as step 18 did for MPC; the margins came out as on the rotations alone
 # (0.75 by the rate, 0.5 predictive, 1.5 and 2.25 by the bound at 0.8 and 0.9), so
 # steps 14, 16, 17 and 19 compute what they did before it.
+diagonal_cells() {  # controller, tuning folder, evaluation folder, sweep options...
+    local controller=$1 tuning=$2 evaluation=$3 tuned
+    shift 3
+    sweep "$@" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
+        --out "$tuning/diagonal_buffer1"
+    for tuned in "" --predictive "--confidence 0.8" "--confidence 0.9"; do
+        # shellcheck disable=SC2086  # an option and its value, or none
+        $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller "$controller" \
+            $tuned "$tuning"
+    done
+    # shellcheck disable=SC2046  # the gate's options
+    sweep "$@" $(gate "$tuning/tuning.json") --out "$evaluation/diagonal"
+}
 DIAGONAL_PPO=(--system $ALL --controller ppo --faults 1024 --buffer-episodes 1 \
     --family diagonal --finetune-budget-scale 0.02 --chunk-size 256 \
     --states-per-fault true --workers 2)
-sweep "${DIAGONAL_PPO[@]}" --preset paper --seed 1 --gate-margin 0.0 \
-    --forecast-width 0.95 --out $S/gate_tuning_ppo_paper/diagonal_buffer1
-$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo \
-    $S/gate_tuning_ppo_paper
-$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo --predictive \
-    $S/gate_tuning_ppo_paper
-for confidence in 0.8 0.9; do
-    $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo \
-        --confidence $confidence $S/gate_tuning_ppo_paper
-done
-# shellcheck disable=SC2046  # the gate's options
-sweep "${DIAGONAL_PPO[@]}" --preset paper $(gate $S/gate_tuning_ppo_paper/tuning.json) \
-    --out $S/safe_adaptation_ppo_paper/diagonal
+diagonal_cells ppo $S/gate_tuning_ppo_paper $S/safe_adaptation_ppo_paper \
+    "${DIAGONAL_PPO[@]}" --preset paper
 # 21. Step 20 on the clean preset (step 15's design; the seed-1 sweep 1524 s at commit
 # c9a26a3). Its seed-1 sweep joins the rotations' in gate_tuning_ppo_per_fault, whose
 # gate then comes out at margin 1.25 (the cart-pole's diagonal faults set it), where
 # the rotations alone gave 0.0: a rerun of step 15 evaluates the rotations at 1.25,
-# which docs/safety.md gives re-gated offline ("Under PPO on the clean preset").
-sweep "${DIAGONAL_PPO[@]}" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
-    --out $S/gate_tuning_ppo_per_fault/diagonal_buffer1
-$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo \
-    $S/gate_tuning_ppo_per_fault
-$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo --predictive \
-    $S/gate_tuning_ppo_per_fault
-for confidence in 0.8 0.9; do
-    $DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate --controller ppo \
-        --confidence $confidence $S/gate_tuning_ppo_per_fault
-done
-# shellcheck disable=SC2046  # the gate's options
-sweep "${DIAGONAL_PPO[@]}" $(gate $S/gate_tuning_ppo_per_fault/tuning.json) \
-    --out $S/safe_adaptation_ppo_per_fault/diagonal
+# which docs/safety.md gives re-gated offline ("Under PPO on the clean preset"), and
+# step 19's bounds for this folder become 2.75 and 3.0.
+diagonal_cells ppo $S/gate_tuning_ppo_per_fault $S/safe_adaptation_ppo_per_fault \
+    "${DIAGONAL_PPO[@]}"

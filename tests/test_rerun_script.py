@@ -1,0 +1,75 @@
+"""``results/sweeps/rerun_strategies.sh`` reruns the committed sweeps it names: each of
+its ``jaxtransfer sweep`` commands, as its dry run prints them, has the settings of
+the command that its ``--out`` folder's README says made that folder."""
+
+import dataclasses
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from jaxtransfer import cli
+from jaxtransfer.sweep_command import sweep_configs
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "results" / "sweeps" / "rerun_strategies.sh"
+REGATED = {
+    "results/sweeps/safe_adaptation_mpc_paper/rotation_scale_random": 0.0,
+    "results/sweeps/mpc_gate_check/rotation_scale_random_paper_seed2": 0.0,
+    "results/sweeps/safe_adaptation_ppo_per_fault/rotation_scale_random": 0.0,
+}
+"""Evaluations that ran before a diagonal tuning sweep joined their gate's tuning
+folder (steps 18 and 21 of the script, docs/safety.md): their committed margin, where
+a rerun takes the margin tuned on both families."""
+
+
+def dry_run_sweeps() -> list[list[str]]:
+    """The ``sweep ...`` arguments of every sweep command in the script's dry run
+    (which reads each gate from its committed ``tuning.json`` with this Python)."""
+    printed = subprocess.run(
+        ["bash", str(SCRIPT)],
+        env=os.environ | {"DRY": "echo", "BIN": str(Path(sys.executable).parent)},
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=ROOT,
+    ).stdout
+    commands = [shlex.split(line) for line in printed.splitlines()]
+    return [
+        c[1:]
+        for c in commands
+        if len(c) > 1 and c[0].endswith("jaxtransfer") and c[1] == "sweep"
+    ]
+
+
+def settings(argv: list[str]) -> tuple[str, list]:
+    """``(--out, the SweepConfigs)`` of ``sweep ...`` arguments, as the CLI parses them."""
+    args = cli._parser().parse_args(argv)
+    return str(args.out), sweep_configs(args)
+
+
+SWEEPS = dry_run_sweeps()
+
+
+def test_the_dry_run_prints_every_gate():
+    assert len(SWEEPS) > 50
+    assert not [a for a in SWEEPS if any(t.startswith("<") for t in a)]
+
+
+@pytest.mark.parametrize("argv", SWEEPS, ids=lambda argv: argv[argv.index("--out") + 1])
+def test_each_sweep_command_is_its_folders_own(argv):
+    out, configs = settings(argv)
+    readme = (ROOT / out / "README.md").read_text()
+    made = re.search(r"Command: `jaxtransfer (sweep [^`]*)`", readme)
+    assert made, f"{out}/README.md names no command"
+    committed_out, committed = settings(shlex.split(made.group(1)))
+    assert committed_out == out
+    if out in REGATED:
+        assert {c.gate_margin for c in committed} == {REGATED[out]}
+        margin = configs[0].gate_margin
+        committed = [dataclasses.replace(c, gate_margin=margin) for c in committed]
+    assert configs == committed
