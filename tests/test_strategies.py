@@ -551,6 +551,20 @@ def test_tune_gate_refuses_a_folder_without_the_controllers_sweeps(
     assert not (tmp_path / "tuning.json").exists()
 
 
+def test_tune_gate_leaves_out_a_sweep_still_running(tmp_path, capsys):
+    from jaxtransfer.experiments import tune_gate
+
+    cell = tmp_path / "diagonal_buffer1" / "spring_mass" / "lqr"
+    cell.mkdir(parents=True)
+    (cell / "arrays.npz").write_bytes(b"")  # a finished cell; its sweep has no README
+    with pytest.raises(SystemExit) as exit_:
+        tune_gate.main([str(tmp_path)])
+    assert exit_.value.code == 2
+    error = capsys.readouterr().err.splitlines()[-1]
+    assert "no **/lqr/arrays.npz of a finished sweep (1 unfinished) under" in error
+    assert not (tmp_path / "tuning.json").exists()
+
+
 def test_the_strategies_draw_from_keys_no_other_stream_uses():
     from jaxtransfer.faults import FAMILIES
     from jaxtransfer.rollout import NOISE_STREAMS

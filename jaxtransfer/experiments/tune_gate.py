@@ -9,8 +9,9 @@
     python -m jaxtransfer.experiments.tune_gate --confidence 0.9 FOLDER
 
 ``folder`` holds sweeps with ``--strategy all`` made on a seed the evaluation faults
-were not drawn with (every ``**/<controller>/arrays.npz`` below it is used; LQR by
-default).
+were not drawn with (every ``**/<controller>/arrays.npz`` of a finished sweep below it
+is used, LQR's by default; a sweep has finished once it has written its folder's
+``README.md``, so the finished cells of a sweep still running are left out).
 """
 
 import argparse
@@ -19,6 +20,12 @@ from pathlib import Path
 
 from jaxtransfer.experiments import CONTROLLERS
 from jaxtransfer.experiments.safety import tune
+
+
+def finished(path: Path) -> bool:
+    """Whether the sweep of ``<sweep>/<system>/<controller>/arrays.npz`` has ended
+    (it writes ``<sweep>/README.md`` last)."""
+    return (path.parents[2] / "README.md").exists()
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -46,9 +53,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.confidence is not None and not 0.0 < args.confidence < 1.0:
         parser.error(f"--confidence must be in (0, 1), got {args.confidence}")
     folder = args.folder
-    paths = sorted(folder.glob(f"**/{args.controller}/arrays.npz"))
+    found = sorted(folder.glob(f"**/{args.controller}/arrays.npz"))
+    paths = [p for p in found if finished(p)]
     if not paths:
-        parser.error(f"no **/{args.controller}/arrays.npz under {folder}")
+        unfinished = f" of a finished sweep ({len(found)} unfinished)" if found else ""
+        parser.error(f"no **/{args.controller}/arrays.npz{unfinished} under {folder}")
     result = tune(paths, args.predictive, args.confidence)
     name = "tuning_predictive" if args.predictive else "tuning"
     if args.confidence is not None:
