@@ -316,3 +316,8 @@ diagonal_cells ppo $S/gate_tuning_ppo_paper $S/safe_adaptation_ppo_paper \
 # step 19's bounds for this folder become 2.75 and 3.0.
 diagonal_cells ppo $S/gate_tuning_ppo_per_fault $S/safe_adaptation_ppo_per_fault \
     "${DIAGONAL_PPO[@]}"
+
+# Last: every evaluation cell above against the safe-adaptation targets
+# (tests/test_scorecard.py checks that the committed file is what this makes).
+$DRY "$BIN/python" -m jaxtransfer.experiments.scorecard --out $S/scorecard.md \
+    $S/safe_adaptation* $S/*_gate_check $S/fit_rcond_noisy/gcv
