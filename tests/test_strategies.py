@@ -452,6 +452,61 @@ def test_the_report_on_hand_made_arrays():
     assert out["forecasts"]["plain"]["coverage"]["rate"] == 1.0
 
 
+def test_by_candidate_counts_harmful_deployments_and_forecast_errors(capsys, tmp_path):
+    """Three faults, ``ce`` forecast 5 too high on each and deployed on the last two,
+    where it realises less than ``pi_s`` on one; ``plain`` forecast exactly."""
+    from jaxtransfer.experiments import regate
+    from jaxtransfer.experiments.safety import by_candidate
+
+    J_s = np.array([-10.0, -10.0, -10.0])
+    realised = {
+        "plain": np.array([-5.0, -10.0, -10.0]),
+        "ce": np.array([-11.0, -4.0, -12.0]),
+    }
+    forecast = {"plain": realised["plain"], "ce": realised["ce"] + 5.0}
+    arrays = {
+        "returns_source": np.repeat(J_s[:, None], 2, 1),
+        "diverged_source": np.zeros(3, bool),
+        "forecast_source": J_s,
+        "forecast_source_returns": np.repeat(J_s[:, None], 4, 1),
+        "forecast_source_draws": np.repeat(J_s[:, None], 2, 1),
+    }
+    for name, array in (
+        ("plain", "transfer_identified"),
+        ("ce", "certainty_equivalent"),
+    ):
+        arrays[f"returns_{array}"] = np.repeat(realised[name][:, None], 2, 1)
+        arrays[f"diverged_{array}"] = np.zeros(3, bool)
+        arrays[f"forecast_{name}"] = forecast[name]
+        arrays[f"forecast_{name}_returns"] = np.repeat(forecast[name][:, None], 4, 1)
+        arrays[f"forecast_{name}_draws"] = np.repeat(forecast[name][:, None], 2, 1)
+        arrays[f"forecast_{name}_low"] = forecast[name] - 1.0
+        arrays[f"forecast_{name}_high"] = forecast[name] + 1.0
+    choice = np.array([0, 1, 1])
+    arrays["selected_choice"] = choice
+    out = by_candidate(arrays, choice)
+    assert out["plain"] == {
+        "deployed": 1,
+        "harmful": 0,
+        "forecast_error": 0.0,
+        "forecast_error_deployed": 0.0,
+    }
+    assert out["ce"] == {
+        "deployed": 2,
+        "harmful": 1,
+        "forecast_error": 5.0,
+        "forecast_error_deployed": 5.0,
+    }
+    # The CLI's gate makes the same choice: ce's forecast gains are 4, 11 and 3,
+    # plain's 5, 0 and 0.
+    path = tmp_path / "arrays.npz"
+    np.savez(path, **arrays)
+    regate.main(["--margin", "0", "--by-candidate", str(path)])
+    rows = capsys.readouterr().out.splitlines()[-2:]
+    assert rows[0].endswith("| plain | 1 | 0 | 0.000 | 0.000 |")
+    assert rows[1].endswith("| ce | 2 | 1 | 5.000 | 5.000 |")
+
+
 def test_tune_with_confidence_takes_the_margin_whose_harm_bound_meets_the_target(
     tmp_path,
 ):

@@ -4,8 +4,10 @@
     python -m jaxtransfer.experiments.regate --margin 1.0 --predictive \\
         results/sweeps/safe_adaptation/*/*/lqr/arrays.npz
 
-Each ``arrays.npz`` must come from a sweep that ran the strategies. Nothing is
-simulated: the gate is recomputed from the saved forecasts, as the sweep computed it.
+``--by-candidate`` adds which candidates the gate deployed, where that was harmful,
+and how far their forecasts were off (``safety.by_candidate``). Each ``arrays.npz``
+must come from a sweep that ran the strategies. Nothing is simulated: the gate is
+recomputed from the saved forecasts, as the sweep computed it.
 """
 
 import argparse
@@ -13,7 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxtransfer.experiments.safety import report
+from jaxtransfer.experiments.safety import by_candidate, regate, report
+
+
+def _number(value: float | None) -> str:
+    return "–" if value is None else f"{value:.3f}"
 
 
 def _rate(entry: dict) -> str:
@@ -36,6 +42,12 @@ def main(argv: list[str] | None = None) -> None:
         default=0,
         help="keep pi_s where the structured fit's rank is below this (0: never)",
     )
+    parser.add_argument(
+        "--by-candidate",
+        action="store_true",
+        help="also print, per file and candidate, the faults the gate deploys it on, "
+        "those where that is harmful, and its forecast jumpstart's median error",
+    )
     args = parser.parse_args(argv)
     if not args.margin >= 0:
         parser.error(f"--margin must be >= 0, got {args.margin}")
@@ -48,6 +60,7 @@ def main(argv: list[str] | None = None) -> None:
         "| sweep | harmful | positive | captured gain | keeps π_s where a candidate "
         "is better |\n|---|---|---|---|---|"
     )
+    rows = []
     for path in args.files:
         with np.load(path) as data:
             arrays = {k: data[k] for k in data.files}
@@ -55,12 +68,27 @@ def main(argv: list[str] | None = None) -> None:
         if not out:
             parser.error(f"{path} has no strategies' forecasts (--strategy none?)")
         rates, gain = out["selected_vs_source"], out["captured_gain"]["mean"]
+        sweep = f"{path.parent.parent.parent} / {path.parent.parent.name}"
         print(
-            f"| {path.parent.parent.parent} / {path.parent.parent.name} "
-            f"| {_rate(rates['harmful'])} | {_rate(rates['positive'])} "
-            f"| {'–' if gain is None else f'{gain:.3f}'} "
+            f"| {sweep} | {_rate(rates['harmful'])} | {_rate(rates['positive'])} "
+            f"| {_number(gain)} "
             f"| {_rate(out['keeps_pi_s_where_a_candidate_is_better'])} |"
         )
+        if args.by_candidate:
+            episodes = arrays["returns_source"].shape[-1] if args.predictive else 0
+            choice = regate(arrays, args.margin, args.min_rank, episodes)
+            rows += [
+                f"| {sweep} | {name} | {c['deployed']} | {c['harmful']} "
+                f"| {_number(c['forecast_error'])} "
+                f"| {_number(c['forecast_error_deployed'])} |"
+                for name, c in by_candidate(arrays, choice).items()
+            ]
+    if rows:
+        print(
+            "\n| sweep | candidate | deployed on | harmful there | forecast jumpstart "
+            "less realised: median | where deployed |\n|---|---|---|---|---|---|"
+        )
+        print("\n".join(rows))
 
 
 if __name__ == "__main__":

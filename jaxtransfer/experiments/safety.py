@@ -74,6 +74,30 @@ def realised(arrays: dict, choice: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return J[rows, choice + 1], D[rows, choice + 1]
 
 
+def by_candidate(arrays: dict, choice: np.ndarray) -> dict:
+    """Per candidate, where the gate's ``choice`` goes wrong: the faults it deploys
+    the candidate on, those of them where that is harmful, and the median error of
+    its forecast jumpstart (forecast less realised, on faults where neither it nor
+    ``pi_s`` diverged), over every fault and over those it is deployed on (``None``:
+    none)."""
+    J_s, D_s = arrays["returns_source"].mean(-1), arrays["diverged_source"]
+    J_sel, D_sel = realised(arrays, choice)
+    harmful = metrics.outcomes(J_sel, J_s, D_sel, D_s) == metrics.HARMFUL
+    median = lambda x: float(np.median(x)) if x.size else None  # noqa: E731
+    out = {}
+    for i, c in enumerate(candidates_in(arrays)):
+        J, D = arrays[f"returns_{_name(c)}"].mean(-1), arrays[f"diverged_{_name(c)}"]
+        error = (arrays[f"forecast_{c}"] - arrays["forecast_source"]) - (J - J_s)
+        bounded, deployed = ~D & ~D_s, choice == i
+        out[c] = {
+            "deployed": int(deployed.sum()),
+            "harmful": int(np.sum(deployed & harmful)),
+            "forecast_error": median(error[bounded]),
+            "forecast_error_deployed": median(error[bounded & deployed]),
+        }
+    return out
+
+
 def _ranks(values: np.ndarray) -> np.ndarray:
     """Average ranks (ties share the mean rank)."""
     order = np.argsort(values, kind="stable")
