@@ -1,5 +1,6 @@
 """Safe-adaptation strategies: the transforms' closed forms, the refinement, the gate."""
 
+import argparse
 import dataclasses
 import json
 
@@ -587,6 +588,34 @@ def test_buffer_steps_keep_the_first_transitions_and_fit_from_them():
     )
     np.testing.assert_allclose(short.A_t_hat, A_hat, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(short.B_t_hat, B_hat, rtol=1e-6, atol=1e-6)
+
+
+def test_the_buffer_study_passes_its_sweep_options_to_every_sweep(capsys):
+    """Without ``--sweep-options`` its configs are SweepConfig's defaults (the
+    committed clean study's); with them, the sweep CLI's parse of them; options the
+    study sets itself are refused by name."""
+    from jaxtransfer.experiments import SweepConfig, buffer_study
+
+    def configs(*options):
+        parser = argparse.ArgumentParser()
+        parser.add_argument("--system", default="spring_mass,pendulum")
+        parser.add_argument("--family", default="rotation_scale_random")
+        parser.add_argument("--faults", type=int, default=64)
+        parser.add_argument("--seed", type=int, default=0)
+        parser.add_argument("--sweep-options", default="")
+        return buffer_study.sweep_configs(parser.parse_args(list(options)))
+
+    family = dict(family="rotation_scale_random", faults=64, controller="lqr")
+    assert configs() == [
+        SweepConfig(system=s, **family) for s in ("spring_mass", "pendulum")
+    ]
+    noisy = configs("--sweep-options", "--preset noisy --fit-rcond gcv")
+    assert [(c.preset, c.fit_rcond) for c in noisy] == [("noisy", "gcv")] * 2
+    with pytest.raises(ValueError, match="may not set --seed, --buffer-steps=3"):
+        configs("--sweep-options", "--seed 2 --buffer-steps=3")
+    with pytest.raises(SystemExit):
+        buffer_study.main(["--sweep-options", "--faults 8"])
+    assert "--sweep-options may not set --faults" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("controller", ["lqr", "mpc"])

@@ -9,10 +9,19 @@ gain, the forecasts' worst Spearman correlation, and the error of the two fault 
 ``F_B`` behind ``nonlinear`` and the forecasts):
 
     python -m jaxtransfer.experiments.buffer_study --out results/sweeps/buffer_study
+
+``--sweep-options`` passes further ``jaxtransfer sweep`` options to every sweep (a
+preset with noise, the gate tuned for it):
+
+    python -m jaxtransfer.experiments.buffer_study --sweep-options "--preset noisy
+        --fit-rcond gcv --states-per-fault true --gate-margin 2.75 --forecast-width
+        4.55" --out results/sweeps/buffer_study_noisy
 """
 
 import argparse
+import dataclasses
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -136,38 +145,65 @@ def plot(results: dict, path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
+OWN = ("--system", "--controller", "--family", "--faults", "--seed", "--buffer-episodes",
+       "--buffer-steps", "--out", "--workers")  # fmt: skip
+"""``jaxtransfer sweep`` options the study sets itself (``--sweep-options`` may not)."""
+
+
+def sweep_configs(args: argparse.Namespace) -> list[SweepConfig]:
+    """One LQR :class:`SweepConfig` per system of the study's ``args``, with its
+    ``--sweep-options`` parsed as ``jaxtransfer sweep`` parses them (its buffer set
+    per buffer size later)."""
+    from jaxtransfer import cli, sweep_command
+
+    options = shlex.split(args.sweep_options)
+    own = [o for o in options if o.split("=")[0] in OWN]
+    if own:
+        raise ValueError(f"--sweep-options may not set {', '.join(own)}")
+    argv = ["sweep", "--system", args.system, "--controller", "lqr", "--family",
+            args.family, "--faults", str(args.faults), "--seed", str(args.seed),
+            *options]  # fmt: skip
+    return sweep_command.sweep_configs(cli._parser().parse_args(argv))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--system", default="spring_mass,pendulum")
     parser.add_argument("--family", default="rotation_scale_random")
     parser.add_argument("--faults", type=int, default=1024)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--sweep-options",
+        default="",
+        help="further `jaxtransfer sweep` options for every sweep, as one string "
+        "(e.g. '--preset noisy --fit-rcond gcv'; not " + ", ".join(OWN) + ")",
+    )
     parser.add_argument("--out", type=Path, default=Path("results/sweeps/buffer_study"))
     args = parser.parse_args(argv)
-    systems = args.system.split(",")
+    try:
+        configs = sweep_configs(args)
+    except ValueError as error:
+        parser.error(str(error))
+    systems = [c.system for c in configs]
     results = {system: {} for system in systems}
-    for system in systems:
-        _, B_s = linearize(tasks.make(system, "clean").system)
+    for base in configs:
+        system = base.system
+        _, B_s = linearize(tasks.make(system, base.preset).system)
         for label, (episodes, steps) in BUFFERS.items():
-            config = SweepConfig(
-                system=system,
-                controller="lqr",
-                family=args.family,
-                faults=args.faults,
-                seed=args.seed,
-                buffer_episodes=episodes,
-                buffer_steps=steps,
+            config = dataclasses.replace(
+                base, buffer_episodes=episodes, buffer_steps=steps
             )
             run_sweep(config, args.out / label)
             with np.load(args.out / label / system / "lqr" / "arrays.npz") as data:
                 arrays = {k: data[k] for k in data.files}
             results[system][label] = row(arrays, np.asarray(B_s))
     args.out.mkdir(parents=True, exist_ok=True)
-    command = "python -m jaxtransfer.experiments.buffer_study " + " ".join(
-        sys.argv[1:] if argv is None else argv
+    command = shlex.join(
+        ["python", "-m", "jaxtransfer.experiments.buffer_study"]
+        + (sys.argv[1:] if argv is None else argv)
     )
     settings = {k: getattr(args, k) for k in ("family", "faults", "seed")}
-    settings |= {"system": systems, "buffers": BUFFERS, "preset": config.preset}
+    settings |= {"system": systems, "buffers": BUFFERS, "preset": base.preset}
     record = {"command": command, "commit": _io.git_commit(), "settings": settings}
     _io.write_atomic(
         args.out / "summary.json", json.dumps(record | {"results": results}, indent=1)
@@ -176,8 +212,8 @@ def main(argv: list[str] | None = None) -> None:
     _io.write_atomic(
         args.out / "README.md",
         f"# How much data: harmful rate vs buffer size\n\nCommand: `{command}` "
-        f"(family {args.family}, {args.faults} faults, seed {args.seed}, clean "
-        f"preset, LQR, every strategy); commit {record['commit']}; "
+        f"(family {args.family}, {args.faults} faults, seed {args.seed}, "
+        f"{base.preset} preset, LQR, every strategy); commit {record['commit']}; "
         f"{_io.machine()['cpu_count']}-core CPU.\n\nHarmful: `J < J(π_s) - τ` against "
         "π_s, divergence an outcome, 95 % bootstrap intervals. Fit errors are "
         "medians over faults of the relative Frobenius error.\n\n"
