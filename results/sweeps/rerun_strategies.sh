@@ -197,6 +197,24 @@ sweep "${SPACECRAFT[@]}" --controller lqr --faults 1024 \
 # docs/safety.md recommends there).
 tuned_cells $S/gate_tuning_noisy_per_fault $S/safe_adaptation_noisy_per_fault \
     --preset noisy --states-per-fault true --fit-rcond gcv  # 16 min at commit 836db9e
+# How much data under noise: step 4's study with step 11's settings and gate, on the
+# rotations (9 min at commit 90c25b9, beside an MPC sweep) and the diagonal family.
+NOISY="--preset noisy --fit-rcond gcv --states-per-fault true"
+NOISY+=" $(gate $S/gate_tuning_noisy_per_fault/tuning.json)"
+$DRY "$BIN/python" -m jaxtransfer.experiments.buffer_study --sweep-options "$NOISY" \
+    --out $S/buffer_study_noisy
+$DRY "$BIN/python" -m jaxtransfer.experiments.buffer_study --system $ALL \
+    --family diagonal --sweep-options "$NOISY" --out $S/buffer_study_noisy_diagonal
+# The gate for five-episode buffers under noise, tuned on seed 1 (docs/safety.md
+# re-gates the studies' five-episode cells with it offline).
+FIVE=("${LQR[@]}" --buffer-episodes 5 --preset noisy --states-per-fault true
+    --fit-rcond gcv)
+sweep --system $TWO "${FIVE[@]}" --family rotation_scale_random \
+    --out $S/gate_tuning_noisy_per_fault_buffer5/rotation_scale_random
+sweep --system $ALL "${FIVE[@]}" --family diagonal \
+    --out $S/gate_tuning_noisy_per_fault_buffer5/diagonal
+$DRY "$BIN/python" -m jaxtransfer.experiments.tune_gate \
+    $S/gate_tuning_noisy_per_fault_buffer5
 rotation_cells() {  # rotation_cells CONTROLLER TUNING_FOLDER EVALUATION_FOLDER SETTINGS...
     # Seed 1's tuning sweep on the rotations, the gate tuned on it (both kinds), and
     # the seed-0 evaluation under that gate.
