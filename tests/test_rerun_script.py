@@ -1,6 +1,7 @@
 """``results/sweeps/rerun_strategies.sh`` reruns the committed sweeps it names: each of
 its ``jaxtransfer sweep`` commands, as its dry run prints them, has the settings of
-the command that its ``--out`` folder's README says made that folder."""
+the command that its ``--out`` folder's README says made that folder, and each buffer study is the
+command of its folder's README."""
 
 import dataclasses
 import os
@@ -27,9 +28,9 @@ folder (steps 18 and 21 of the script, docs/safety.md): their committed margin, 
 a rerun takes the margin tuned on both families."""
 
 
-def dry_run_sweeps() -> list[list[str]]:
-    """The ``sweep ...`` arguments of every sweep command in the script's dry run
-    (which reads each gate from its committed ``tuning.json`` with this Python)."""
+def dry_run() -> list[list[str]]:
+    """Every command of the script's dry run, split as a shell would (it reads each
+    gate from its committed ``tuning.json`` with this Python)."""
     printed = subprocess.run(
         ["bash", str(SCRIPT)],
         env=os.environ | {"DRY": "echo", "BIN": str(Path(sys.executable).parent)},
@@ -38,21 +39,25 @@ def dry_run_sweeps() -> list[list[str]]:
         check=True,
         cwd=ROOT,
     ).stdout
-    commands = [shlex.split(line) for line in printed.splitlines()]
-    return [
-        c[1:]
-        for c in commands
-        if len(c) > 1 and c[0].endswith("jaxtransfer") and c[1] == "sweep"
-    ]
+    return [shlex.split(line) for line in printed.splitlines()]
+
+
+COMMANDS = dry_run()
+SWEEPS = [
+    c[1:]
+    for c in COMMANDS
+    if len(c) > 1 and c[0].endswith("jaxtransfer") and c[1] == "sweep"
+]
+"""The ``sweep ...`` arguments of every sweep command of the dry run."""
+STUDY = ["-m", "jaxtransfer.experiments.buffer_study"]
+STUDIES = [c[3:] for c in COMMANDS if c[1:3] == STUDY]
+"""The arguments of every buffer study of the dry run."""
 
 
 def settings(argv: list[str]) -> tuple[str, list]:
     """``(--out, the SweepConfigs)`` of ``sweep ...`` arguments, as the CLI parses them."""
     args = cli._parser().parse_args(argv)
     return str(args.out), sweep_configs(args)
-
-
-SWEEPS = dry_run_sweeps()
 
 
 def test_the_dry_run_prints_every_gate():
@@ -73,3 +78,12 @@ def test_each_sweep_command_is_its_folders_own(argv):
         margin = configs[0].gate_margin
         committed = [dataclasses.replace(c, gate_margin=margin) for c in committed]
     assert configs == committed
+
+
+def test_the_buffer_studies_are_their_folders_own():
+    assert len(STUDIES) == 3
+    for argv in STUDIES:
+        out = argv[argv.index("--out") + 1]
+        readme = (ROOT / out / "README.md").read_text()
+        made = re.search(r"Command: `python (-m [^`]*)`", readme)
+        assert shlex.split(made.group(1)) == [*STUDY, *argv]

@@ -17,7 +17,8 @@
 # its own states) 14 min and step 11 (the same design under noise) 16 min at 4912304.
 # `DRY=echo bash results/sweeps/rerun_strategies.sh` prints the commands instead, each
 # gate read from its committed tuning.json; tests/test_rerun_script.py checks that
-# every sweep command it prints has the settings of its folder's README command. Not
+# every sweep command it prints has the settings of its folder's README command, and
+# every buffer study its README's command. Not
 # covered: the LQR pairs of rotation_scale_random, whose folder also holds MPC sweeps
 # (rerun them as its README says). `--system all`
 # in the older READMEs meant these four systems; it now includes the spacecraft.
@@ -34,6 +35,9 @@ TWO=spring_mass,pendulum
 ALL=temperature,spring_mass,pendulum,cartpole
 
 sweep() { $DRY "$BIN/jaxtransfer" sweep "$@"; }
+quoted() {  # a command whose arguments hold spaces: its dry run prints them quoted
+    if [ -n "$DRY" ]; then printf '%q ' "$@" | sed 's/ $/\n/'; else "$@"; fi
+}
 
 # 1. Seed 1: the sweeps the gate is tuned on.
 sweep --system $ALL "${LQR[@]}" --family diagonal --out $S/gate_tuning/diagonal
@@ -201,9 +205,9 @@ tuned_cells $S/gate_tuning_noisy_per_fault $S/safe_adaptation_noisy_per_fault \
 # rotations (9 min at commit 90c25b9, beside an MPC sweep) and the diagonal family.
 NOISY="--preset noisy --fit-rcond gcv --states-per-fault true"
 NOISY+=" $(gate $S/gate_tuning_noisy_per_fault/tuning.json)"
-$DRY "$BIN/python" -m jaxtransfer.experiments.buffer_study --sweep-options "$NOISY" \
+quoted "$BIN/python" -m jaxtransfer.experiments.buffer_study --sweep-options "$NOISY" \
     --out $S/buffer_study_noisy
-$DRY "$BIN/python" -m jaxtransfer.experiments.buffer_study --system $ALL \
+quoted "$BIN/python" -m jaxtransfer.experiments.buffer_study --system $ALL \
     --family diagonal --sweep-options "$NOISY" --out $S/buffer_study_noisy_diagonal
 # The gate for five-episode buffers under noise, tuned on seed 1 (docs/safety.md
 # re-gates the studies' five-episode cells with it offline).
