@@ -1,7 +1,7 @@
 """``results/sweeps/rerun_strategies.sh`` reruns the committed sweeps it names: each of
 its ``jaxtransfer sweep`` commands, as its dry run prints them, has the settings of
-the command that its ``--out`` folder's README says made that folder, and each buffer study is the
-command of its folder's README."""
+the command that its ``--out`` folder's README says made that folder, and each buffer
+study is the command of its folder's README."""
 
 import dataclasses
 import os
