@@ -14,7 +14,9 @@ ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ROOT / "results" / "sweeps" / "scorecard.md"
 
 
-def rate(value: float) -> dict:
+def rate(value: float | None) -> dict:
+    if value is None:  # as metrics.rate of no faults
+        return {"rate": None, "ci": None, "count": 0}
     return {"rate": value, "ci": [max(value - 0.01, 0.0), value + 0.01], "count": 1024}
 
 
@@ -63,7 +65,12 @@ def test_each_target_is_missed_only_past_its_threshold(tmp_path):
         "rotation_scale_random",
         {"spring_mass": at_the_thresholds, "pendulum": past_them},
     )
-    write_sweep(tmp_path / "diagonal", "diagonal", {"pendulum": past_them})
+    no_gain_to_take = summary(0.0, None, None, (None, None), (0.9, 0.9), 0.0)
+    write_sweep(
+        tmp_path / "diagonal",
+        "diagonal",
+        {"pendulum": past_them, "temperature": no_gain_to_take},
+    )
     (tmp_path / "notes" / "README.md").parent.mkdir()
     (tmp_path / "notes" / "README.md").write_text("not a sweep's README\n")
     cells = {
@@ -71,6 +78,7 @@ def test_each_target_is_missed_only_past_its_threshold(tmp_path):
     }
     assert set(cells) == {
         ("diagonal", "pendulum"),
+        ("diagonal", "temperature"),
         ("rotations", "pendulum"),
         ("rotations", "spring_mass"),
     }
@@ -86,6 +94,10 @@ def test_each_target_is_missed_only_past_its_threshold(tmp_path):
     # The over-plain target is the rotations' only; a Spearman of None is not a miss.
     assert cells["diagonal", "pendulum"].misses()[-1] == "coverage"
     assert cells["rotations", "pendulum"].spearman() == (0.89, "plain")
+    # Nothing to gain: neither gain nor keep rate is defined, and neither is missed.
+    assert cells["diagonal", "temperature"].misses() == []
+    assert "| temperature | lqr |" in scorecard.table(list(cells.values()))
+    assert scorecard.worst_by_design(list(cells.values())).count("\n") == 4
     assert cells["rotations", "spring_mass"].config.gate_margin == 0.25
 
 

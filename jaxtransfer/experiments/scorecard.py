@@ -54,7 +54,8 @@ class Cell:
             missed.append("harm")
         if self.gain() is not None and self.gain() < GAIN:
             missed.append("gain")
-        if s["keeps_pi_s_where_a_candidate_is_better"]["rate"] > KEEP:
+        keep = s["keeps_pi_s_where_a_candidate_is_better"]["rate"]
+        if keep is not None and keep > KEEP:  # None: no fault had a better candidate
             missed.append("keep")
         spearman = self.spearman()
         if spearman is not None and spearman[0] < SPEARMAN:
@@ -138,6 +139,8 @@ def _number(value: float | None) -> str:
 
 
 def _rate(block: dict) -> str:
+    if block["rate"] is None:
+        return "–"
     low, high = block["ci"]
     return f"{100 * block['rate']:.2f} [{100 * low:.2f}, {100 * high:.2f}]"
 
@@ -186,7 +189,8 @@ def worst_by_design(found: list[Cell]) -> str:
     for (design, family), group in sorted(designs.items()):
         s = [c.summary["strategies"] for c in group]
         harm = max(x["selected_vs_source"]["harmful"]["rate"] for x in s)
-        keep = max(x["keeps_pi_s_where_a_candidate_is_better"]["rate"] for x in s)
+        keeps = [x["keeps_pi_s_where_a_candidate_is_better"]["rate"] for x in s]
+        keep = max((k for k in keeps if k is not None), default=None)
         gains = [c.gain() for c in group if c.gain() is not None]
         ranks = [r[0] for r in map(Cell.spearman, group) if r is not None]
         lowest = lambda values: _number(min(values) if values else None)  # noqa: E731
@@ -197,7 +201,8 @@ def worst_by_design(found: list[Cell]) -> str:
         )
         rows.append(
             f"| {design} | {family} | {names('controller')} | {names('preset')} | {names('seed')} "
-            f"| {len(group)} | {100 * harm:.2f} | {lowest(gains)} | {100 * keep:.2f} "
+            f"| {len(group)} | {100 * harm:.2f} | {lowest(gains)} "
+            f"| {'–' if keep is None else f'{100 * keep:.2f}'} "
             f"| {lowest(ranks)} | {100 * low:.1f}–{100 * high:.1f} "
             f"| {sum(not c.misses() for c in group)} |"
         )
