@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from jaxtransfer import cli
+from jaxtransfer.experiments import scorecard
 from jaxtransfer.sweep_command import sweep_configs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,10 +69,9 @@ def test_the_dry_run_prints_every_gate():
 @pytest.mark.parametrize("argv", SWEEPS, ids=lambda argv: argv[argv.index("--out") + 1])
 def test_each_sweep_command_is_its_folders_own(argv):
     out, configs = settings(argv)
-    readme = (ROOT / out / "README.md").read_text()
-    made = re.search(r"Command: `jaxtransfer (sweep [^`]*)`", readme)
+    made = scorecard.sweep_command(ROOT / out / "README.md")
     assert made, f"{out}/README.md names no command"
-    committed_out, committed = settings(shlex.split(made.group(1)))
+    committed_out, committed = settings(made)
     assert committed_out == out
     if out in REGATED:
         assert {c.gate_margin for c in committed} == {REGATED[out]}

@@ -138,6 +138,11 @@ def _number(value: float | None) -> str:
     return "–" if value is None else f"{value:.3f}"
 
 
+def _rule(head: str) -> str:
+    """The Markdown separator row under the table header ``head``."""
+    return "|" + "---|" * (head.count(" | ") + 1)
+
+
 def _rate(block: dict) -> str:
     if block["rate"] is None:
         return "–"
@@ -154,7 +159,7 @@ def table(found: list[Cell]) -> str:
         "margin | faults | harmful % | positive − plain (points) | captured gain | "
         "keeps π_s % | worst Spearman | coverage % | misses |"
     )
-    rows = [head, "|" + "---|" * head.count(" | ") + "---|"]
+    rows = [head, _rule(head)]
     for cell in found:
         c, s = cell.config, cell.summary["strategies"]
         spearman = cell.spearman()
@@ -185,7 +190,7 @@ def worst_by_design(found: list[Cell]) -> str:
         "| design | family | controllers | presets | seeds | cells | harmful % | "
         "captured gain | keeps π_s % | worst Spearman | coverage % | meet every target |"
     )
-    rows = [head, "|" + "---|" * head.count(" | ") + "---|"]
+    rows = [head, _rule(head)]
     for (design, family), group in sorted(designs.items()):
         s = [c.summary["strategies"] for c in group]
         harm = max(x["selected_vs_source"]["harmful"]["rate"] for x in s)
