@@ -60,6 +60,6 @@ $PY benchmarks/ppo_sb3.py --systems temperature spring_mass pendulum cartpole \
     --out $OUT/ppo_sb3.json
 $PY benchmarks/ppo_rejax.py --out $OUT/ppo_rejax.json
 # Issue 12: the structured fault fit under sensor noise (accuracy, not speed;
-# docs/safety.md quotes it).
+# docs/safety_noise.md quotes it).
 $PY benchmarks/structured_fit_noise.py --faults 256 --out $OUT/structured_fit_noise.json
 $PY benchmarks/summarize.py --dir $OUT > results/benchmarks.md

@@ -12,7 +12,7 @@ def python_blocks(name: str) -> list[str]:
     return re.findall(r"```python\n(.*?)```", (DOCS / name).read_text(), re.S)
 
 
-@pytest.mark.parametrize("name", ["api.md", "extending.md", "safety.md"])
+@pytest.mark.parametrize("name", ["api.md", "extending.md", "safety_spacecraft.md"])
 def test_python_examples_run(name):
     blocks = python_blocks(name)
     assert blocks, f"{name} has no Python example"

@@ -25,8 +25,8 @@ REGATED = {
     "results/sweeps/safe_adaptation_ppo_per_fault/rotation_scale_random": 0.0,
 }
 """Evaluations that ran before a diagonal tuning sweep joined their gate's tuning
-folder (steps 18 and 21 of the script, docs/safety.md): their committed margin, where
-a rerun takes the margin tuned on both families."""
+folder (steps 18 and 21 of the script, docs/safety_per_fault.md): their committed
+margin, where a rerun takes the margin tuned on both families."""
 
 
 def dry_run() -> list[list[str]]:

@@ -84,7 +84,7 @@ sweep --system $ALL "${EVAL[@]}" --family diagonal --preset noisy $NOISY --worke
 sweep --system $TWO "${EVAL[@]}" --family rotation_scale_random --preset noisy $NOISY \
     --workers 2 --out $S/safe_adaptation_noisy/rotation_scale_random
 
-# The noisy cart-pole with the structured fit's cut-off at 1e-3 (docs/safety.md): the
+# The noisy cart-pole with the structured fit's cut-off at 1e-3 (docs/safety_noise.md): the
 # seed-1 check (re-gated offline at the noisy margin), then the seed-0 evaluation.
 sweep --system cartpole "${LQR[@]}" --family diagonal --buffer-episodes 1 --preset noisy \
     --fit-rcond 1e-3 --workers 2 --out $S/fit_rcond_noisy/tuning_diagonal_buffer1
@@ -130,7 +130,7 @@ $DRY "$BIN/python" -m jaxtransfer.experiments.buffer_study --out $S/buffer_study
 sweep --system spacecraft --controller lqr --faults 1024 --buffer-episodes 1 \
     --family actuators $CLEAN --workers 2 --pin-workers \
     --out $S/safe_adaptation/actuators
-# The same with the buffer excited about pi_s's executed action (docs/safety.md).
+# The same with the buffer excited about pi_s's executed action (docs/safety_spacecraft.md).
 # shellcheck disable=SC2086
 sweep --system spacecraft --controller lqr --faults 1024 --buffer-episodes 1 \
     --family actuators $CLEAN --buffer-dither 0.1 --chunk-size 128 --workers 2 \
@@ -198,7 +198,7 @@ sweep "${SPACECRAFT[@]}" --controller lqr --faults 1024 \
     $(gate $S/gate_tuning_actuators_per_fault/tuning.json) \
     --out $S/safe_adaptation_per_fault/actuators_dither
 # 11. Section 6 under noise, with the cut-off chosen by cross-validation (the setting
-# docs/safety.md recommends there).
+# docs/safety_noise.md recommends).
 tuned_cells $S/gate_tuning_noisy_per_fault $S/safe_adaptation_noisy_per_fault \
     --preset noisy --states-per-fault true --fit-rcond gcv  # 16 min at commit 836db9e
 # How much data under noise: step 4's study with step 11's settings and gate, on the
@@ -209,8 +209,8 @@ quoted "$BIN/python" -m jaxtransfer.experiments.buffer_study --sweep-options "$N
     --out $S/buffer_study_noisy
 quoted "$BIN/python" -m jaxtransfer.experiments.buffer_study --system $ALL \
     --family diagonal --sweep-options "$NOISY" --out $S/buffer_study_noisy_diagonal
-# The gate for five-episode buffers under noise, tuned on seed 1 (docs/safety.md
-# re-gates the studies' five-episode cells with it offline).
+# The gate for five-episode buffers under noise, tuned on seed 1
+# (docs/safety_noise.md re-gates the studies' five-episode cells with it offline).
 FIVE=("${LQR[@]}" --buffer-episodes 5 --preset noisy --states-per-fault true
     --fit-rcond gcv)
 sweep --system $TWO "${FIVE[@]}" --family rotation_scale_random \
@@ -260,7 +260,7 @@ rotation_cells ppo $S/gate_tuning_ppo_per_fault $S/safe_adaptation_ppo_per_fault
     "${PPO[@]}"
 # 16. Step 15's evaluation on fresh faults (seed 2) under step 14's gate (margin 0.75,
 # width 1.75): the clean preset's seed-1 margin of 0 missed the harm target on seed 0
-# (docs/safety.md, "Under PPO on the clean preset"). About 7 min at commit a1d4e08.
+# (docs/safety_per_fault.md, "Under PPO on the clean preset"). About 7 min at commit a1d4e08.
 # shellcheck disable=SC2046  # the gate's options
 sweep "${PPO[@]}" --seed 2 $(gate $S/gate_tuning_ppo_paper/tuning.json) \
     --out $S/ppo_gate_check/rotation_scale_random_seed2
@@ -277,11 +277,11 @@ sweep "${PPO[@]}" --preset paper --seed 2 $(gate $S/gate_tuning_ppo_paper/tuning
 # a one-episode buffer, each fault's own states, two workers; 55 min for the tuning
 # sweep at commit c68fbe8, the temperature's and the cart-pole's plans most of it). Its
 # seed-1 sweep joins the rotations' in gate_tuning_mpc_paper, so that one MPC gate of
-# the paper preset is tuned on both families (docs/safety.md, "Under MPC on the paper
+# the paper preset is tuned on both families (docs/safety_per_fault.md, "Under MPC on the paper
 # preset"): margin 1.75, where the rotations alone gave 0.0. Step 13's evaluations ran
 # under the rotations' gate, before this sweep existed (their own READMEs say so); a
 # rerun of step 13 with this folder present tunes on both families and evaluates the
-# rotations again at 1.75, which docs/safety.md gives re-gated offline.
+# rotations again at 1.75, which docs/safety_per_fault.md gives re-gated offline.
 DIAGONAL_MPC=(--system $ALL --controller mpc --faults 1024 --buffer-episodes 1 \
     --family diagonal --chunk-size 128 --states-per-fault true --preset paper --workers 2)
 sweep "${DIAGONAL_MPC[@]}" --seed 1 --gate-margin 0.0 --forecast-width 0.95 \
@@ -334,7 +334,7 @@ diagonal_cells ppo $S/gate_tuning_ppo_paper $S/safe_adaptation_ppo_paper \
 # c9a26a3). Its seed-1 sweep joins the rotations' in gate_tuning_ppo_per_fault, whose
 # gate then comes out at margin 1.25 (the cart-pole's diagonal faults set it), where
 # the rotations alone gave 0.0: a rerun of step 15 evaluates the rotations at 1.25,
-# which docs/safety.md gives re-gated offline ("Under PPO on the clean preset"), and
+# which docs/safety_per_fault.md gives re-gated offline ("Under PPO on the clean preset"), and
 # step 19's bounds for this folder become 2.75 and 3.0.
 diagonal_cells ppo $S/gate_tuning_ppo_per_fault $S/safe_adaptation_ppo_per_fault \
     "${DIAGONAL_PPO[@]}"
