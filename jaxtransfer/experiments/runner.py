@@ -242,13 +242,16 @@ def _sweep_state(config: SweepConfig, out: Path) -> _SweepState:
     )
 
 
-def _chunk_inputs(faults: Fault, i: int, config: SweepConfig) -> tuple:
-    """``(faults, indices)``: chunk ``i``'s inputs, padded to ``config.chunk_size``
-    with the last fault (one compiled shape for every chunk) and placed on
-    ``config.devices`` devices."""
-    size, total = config.chunk_size, faults.F_A.shape[0]
-    chunk = jax.tree.map(lambda a: a[i * size : (i + 1) * size], faults)
-    count = chunk.F_A.shape[0]
+def _chunk(faults: Fault, i: int, size: int) -> Fault:
+    """Chunk ``i`` of ``faults``, ``size`` faults a chunk (the last may be short)."""
+    return jax.tree.map(lambda a: a[i * size : (i + 1) * size], faults)
+
+
+def _chunk_inputs(chunk: Fault, i: int, total: int, config: SweepConfig) -> tuple:
+    """``(faults, indices)``: the inputs of chunk ``i`` (its faults ``chunk`` of the
+    sweep's ``total``), padded to ``config.chunk_size`` with the last fault (one
+    compiled shape for every chunk) and placed on ``config.devices`` devices."""
+    size, count = config.chunk_size, chunk.F_A.shape[0]
     padded = jax.tree.map(
         lambda a: np.concatenate([a, np.repeat(a[-1:], size - count, 0)]), chunk
     )
@@ -273,7 +276,8 @@ def prepare(config: SweepConfig, out: Path) -> Prepared | None:
     if stored is not None:
         return None
     context = controller(config.controller).context(env, config, folder)
-    inputs = _chunk_inputs(faults, 0, config)
+    chunk = _chunk(faults, 0, config.chunk_size)
+    inputs = _chunk_inputs(chunk, 0, faults.F_A.shape[0], config)
     chunk_evaluator(env, config).lower(context, *inputs).compile()
     return Prepared(config.fingerprint(), context)
 
@@ -372,7 +376,7 @@ def run_sweep(
     chunks, seconds, others = {}, {}, {}
     for i in range(n_chunks):
         path = folder / "chunks" / f"chunk_{i:05d}.npz"
-        chunk = jax.tree.map(lambda a: a[i * size : (i + 1) * size], faults)
+        chunk = _chunk(faults, i, size)
         count = chunk.F_A.shape[0]
         meta = {
             "fingerprint": config.fingerprint(),
@@ -388,7 +392,7 @@ def run_sweep(
         else:
             if context is None:
                 context = experiment.context(env, config, folder)
-            inputs = _chunk_inputs(faults, i, config)
+            inputs = _chunk_inputs(chunk, i, total, config)
             label = f"{config.system}/{config.controller} chunk {i + 1}/{n_chunks}"
             progress.start_chunk(None if progress_fn is None else label)
             start = time.perf_counter()
