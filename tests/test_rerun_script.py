@@ -20,13 +20,22 @@ from jaxtransfer.sweep_command import sweep_configs
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "results" / "sweeps" / "rerun_strategies.sh"
 REGATED = {
-    "results/sweeps/safe_adaptation_mpc_paper/rotation_scale_random": 0.0,
-    "results/sweeps/mpc_gate_check/rotation_scale_random_paper_seed2": 0.0,
-    "results/sweeps/safe_adaptation_ppo_per_fault/rotation_scale_random": 0.0,
+    "results/sweeps/safe_adaptation_mpc_paper/rotation_scale_random": {
+        "gate_margin": 0.0
+    },
+    "results/sweeps/mpc_gate_check/rotation_scale_random_paper_seed2": {
+        "gate_margin": 0.0
+    },
+    "results/sweeps/safe_adaptation_ppo_per_fault/rotation_scale_random": {
+        "gate_margin": 0.0
+    },
+    "results/sweeps/safe_adaptation_mpc_per_fault/rotation_scale_random": {
+        "forecast_width": 1.8
+    },
 }
 """Evaluations that ran before a diagonal tuning sweep joined their gate's tuning
-folder (steps 18 and 21 of the script, docs/safety_per_fault.md): their committed
-margin, where a rerun takes the margin tuned on both families."""
+folder (steps 18, 21 and 22 of the script, docs/safety_per_fault.md): their committed
+gate settings, where a rerun takes those tuned on both families."""
 
 
 def dry_run() -> list[list[str]]:
@@ -73,10 +82,10 @@ def test_each_sweep_command_is_its_folders_own(argv):
     assert made, f"{out}/README.md names no command"
     committed_out, committed = settings(made)
     assert committed_out == out
-    if out in REGATED:
-        assert {c.gate_margin for c in committed} == {REGATED[out]}
-        margin = configs[0].gate_margin
-        committed = [dataclasses.replace(c, gate_margin=margin) for c in committed]
+    for field, value in REGATED.get(out, {}).items():
+        assert {getattr(c, field) for c in committed} == {value}
+        tuned = getattr(configs[0], field)
+        committed = [dataclasses.replace(c, **{field: tuned}) for c in committed]
     assert configs == committed
 
 

@@ -282,7 +282,8 @@ def test_the_predictive_gate_reaches_the_sweep(tmp_path, capsys):
     choices are the offline predictive gate's, and no candidate is deployed that the
     forecast-only gate at the same margin keeps out. ``python -m
     jaxtransfer.experiments.regate`` prints the summary's own rates for the sweep's
-    gate, and refuses a file that is not there."""
+    gate and, with ``--width``, the summary's coverage at the sweep's width, and
+    refuses a file that is not there."""
     from jaxtransfer.experiments import SweepConfig, regate, run_sweep, safety
 
     config = SweepConfig(
@@ -314,6 +315,14 @@ def test_the_predictive_gate_reaches_the_sweep(tmp_path, capsys):
     row = capsys.readouterr().out.splitlines()[-1].split(" | ")
     harmful = summary["strategies"]["selected_vs_source"]["harmful"]["rate"]
     assert row[1].startswith(f"{harmful:.4f}")
+    regate.main(["--margin", "0", "--width", str(config.forecast_width), path])
+    printed = capsys.readouterr().out.split("coverage at width")[1].splitlines()[2:]
+    coverage = {r.split(" | ")[1]: r.split(" | ")[2].rstrip(" |") for r in printed}
+    forecasts = summary["strategies"]["forecasts"]
+    assert coverage == {c: f"{f['coverage']['rate']:.4f}" for c, f in forecasts.items()}
+    with pytest.raises(SystemExit):
+        regate.main(["--margin", "0", "--width", "0", path])
+    assert "--width must be > 0, got 0.0" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         regate.main(["--margin", "1", str(tmp_path / "missing.npz")])
     assert "no such file" in capsys.readouterr().err

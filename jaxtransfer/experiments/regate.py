@@ -5,7 +5,9 @@
         results/sweeps/safe_adaptation/*/*/lqr/arrays.npz
 
 ``--by-candidate`` adds which candidates the gate deployed, where that was harmful,
-and how far their forecasts were off (``safety.by_candidate``). Each ``arrays.npz``
+and how far their forecasts were off (``safety.by_candidate``). ``--width`` adds each
+candidate's forecast coverage at another interval width (``safety.coverage_at``),
+which the gate's choice does not depend on. Each ``arrays.npz``
 must come from a sweep that ran the strategies. Nothing is simulated: the gate is
 recomputed from the saved forecasts, as the sweep computed it.
 """
@@ -15,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxtransfer.experiments.safety import by_candidate, regate, report
+from jaxtransfer.experiments.safety import by_candidate, coverage_at, regate, report
 
 
 def _number(value: float | None) -> str:
@@ -48,11 +50,19 @@ def main(argv: list[str] | None = None) -> None:
         help="also print, per file and candidate, the faults the gate deploys it on, "
         "those where that is harmful, and its forecast jumpstart's median error",
     )
+    parser.add_argument(
+        "--width",
+        type=float,
+        help="also print, per file and candidate, the share of faults whose realised "
+        "mean return lies in the forecast interval mean -+ width sigma",
+    )
     args = parser.parse_args(argv)
     if not args.margin >= 0:
         parser.error(f"--margin must be >= 0, got {args.margin}")
     if args.min_rank < 0:
         parser.error(f"--min-rank must be >= 0, got {args.min_rank}")
+    if args.width is not None and not args.width > 0:
+        parser.error(f"--width must be > 0, got {args.width}")
     missing = [str(f) for f in args.files if not f.is_file()]
     if missing:
         parser.error(f"no such file: {', '.join(missing)}")
@@ -60,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
         "| sweep | harmful | positive | captured gain | keeps π_s where a candidate "
         "is better |\n|---|---|---|---|---|"
     )
-    rows = []
+    rows, coverage = [], []
     for path in args.files:
         with np.load(path) as data:
             arrays = {k: data[k] for k in data.files}
@@ -83,12 +93,22 @@ def main(argv: list[str] | None = None) -> None:
                 f"| {_number(c['forecast_error_deployed'])} |"
                 for name, c in by_candidate(arrays, choice).items()
             ]
+        if args.width is not None:
+            coverage += [
+                f"| {sweep} | {name} | {share:.4f} |"
+                for name, share in coverage_at(arrays, args.width).items()
+            ]
     if rows:
         print(
             "\n| sweep | candidate | deployed on | harmful there | forecast jumpstart "
             "less realised: median | where deployed |\n|---|---|---|---|---|---|"
         )
         print("\n".join(rows))
+    if coverage:
+        print(
+            f"\n| sweep | candidate | coverage at width {args.width:g} |\n|---|---|---|"
+        )
+        print("\n".join(coverage))
 
 
 if __name__ == "__main__":

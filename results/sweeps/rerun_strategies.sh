@@ -338,6 +338,22 @@ diagonal_cells ppo $S/gate_tuning_ppo_paper $S/safe_adaptation_ppo_paper \
 # step 19's bounds for this folder become 2.75 and 3.0.
 diagonal_cells ppo $S/gate_tuning_ppo_per_fault $S/safe_adaptation_ppo_per_fault \
     "${DIAGONAL_PPO[@]}"
+# 22. Step 12 (MPC, clean preset) on the diagonal family, every single-input system
+# but the cart-pole (1024 faults a cell, a one-episode buffer, each fault's own states,
+# two workers; the seed-1 sweep 15,600 s of chunk time at commit ca33dec, the
+# temperature's two thirds of it). The cart-pole is left out: its clean MPC plans at
+# every step, and a chunk of 128 of its faults outlasted a 2.8 h session (docs/safety.md,
+# "What is not done yet"). Its seed-1 sweep joins the rotations' in
+# gate_tuning_mpc_per_fault: the margins stay 0.0 (rate, predictive), 0.25 and 1.25
+# (bound at 0.8 and 0.9), and the width goes from 1.8 to 1.75, which moves the forecast
+# intervals' coverage but no choice: a rerun of step 12 evaluates the rotations at
+# 1.75, which docs/safety_per_fault.md gives re-computed offline ("Under MPC", "The
+# diagonal family"; the evaluation took 2238 s at commit cae1478).
+DIAGONAL_MPC_CLEAN=(--system spring_mass,pendulum,temperature --controller mpc \
+    --faults 1024 --buffer-episodes 1 --family diagonal --chunk-size 128 \
+    --states-per-fault true --workers 2)
+diagonal_cells mpc $S/gate_tuning_mpc_per_fault $S/safe_adaptation_mpc_per_fault \
+    "${DIAGONAL_MPC_CLEAN[@]}"
 
 # Last: every evaluation cell above against the safe-adaptation targets
 # (tests/test_scorecard.py checks that the committed file is what this makes).
