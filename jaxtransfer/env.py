@@ -253,7 +253,9 @@ def step_components(
         x_next[i] = _wrap(env, x_next[i])
     terminated = jnp.zeros(x_next[0].shape, bool)
     for index, limit in env.termination_bounds:
-        terminated = terminated | (jnp.abs(x_next[index]) > limit)
+        # Not within the bound, so that a NaN state ends the episode too: under the
+        # alive reward it would otherwise score every remaining step.
+        terminated = terminated | ~(jnp.abs(x_next[index]) <= limit)
     return tuple(x_next), f_next, reward, terminated
 
 

@@ -210,3 +210,24 @@ def test_a_nan_state_is_flagged_as_diverged():
     assert bool(jnp.isnan(traj.x_next).all()) and bool(diverged(env, traj))
     total, hit = episode_return(env, nan, None, no_fault(2), x0)
     assert bool(jnp.isnan(total)) and bool(hit)
+
+
+def test_a_nan_state_ends_an_alive_episode():
+    """The cart-pole scores 1 a step while the pole is up: a NaN state (an
+    action that left the numbers) is a fall, not a pole kept up for the rest of the
+    episode, in the episode's return as in a forecast's."""
+    env = make("cartpole", "clean")
+    nan_after_one = lambda params, x: jnp.where(  # noqa: E731
+        jnp.abs(x[0]) > 0, jnp.full(1, jnp.nan), jnp.zeros(1)
+    ).astype(jnp.float32)
+    x0 = jnp.asarray([0.0, 0.01, 0.0, 0.0], jnp.float32)
+    total, hit = episode_return(env, nan_after_one, None, no_fault(4), x0)
+    assert bool(hit) and float(total) == 2.0
+    _, _, terminated = step(
+        env,
+        env.system.nominal_params,
+        no_fault(4),
+        EnvState(x=jnp.full(4, jnp.nan), f_prev=jnp.zeros(4)),
+        jnp.zeros(1, jnp.float32),
+    )
+    assert bool(terminated)
