@@ -1,5 +1,7 @@
 """jaxtransfer: model-based policy adaptation after parametric faults, in JAX."""
 
+# First, before any program is lowered: no batched LAPACK call can deadlock XLA:CPU.
+from jaxtransfer import _lapack_inline  # noqa: F401  (isort: skip)
 from jaxtransfer import control, faults, identify, systems, tasks, transform
 from jaxtransfer.control import dlqr, linear_feedback, lqr
 from jaxtransfer.env import Env, initial_states

@@ -7,6 +7,7 @@
 - :func:`machine`: what a benchmark or a sweep ran on, with the load average.
 """
 
+import contextlib
 import os
 import platform
 import subprocess
@@ -45,11 +46,22 @@ def git_commit() -> str:
     return commit + ("+dirty" if dirty else "")
 
 
+TEMPORARY_SUFFIX = ".partial"
+"""The suffix of a file being written: no ``*.npz`` or ``*.json`` pattern matches it."""
+
+
+def _temporary(path: Path) -> tuple[int, str]:
+    """An open descriptor and the name of a new temporary file beside ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return tempfile.mkstemp(
+        dir=path.parent, prefix=f".{path.name}.", suffix=TEMPORARY_SUFFIX
+    )
+
+
 def write_atomic(path: str | Path, data: str | bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    fd, tmp = _temporary(path)
     try:
         with os.fdopen(fd, "wb" if isinstance(data, bytes) else "w") as f:
             f.write(data)
@@ -62,15 +74,29 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
 def save_npz_atomic(path: str | Path, **arrays) -> None:
     """``numpy.savez(path, **arrays)``, atomically (see :func:`write_atomic`)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
-    os.close(fd)
+    fd, tmp = _temporary(path)
     try:
-        np.savez(tmp, **arrays)
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def remove_stale_temporaries(folder: str | Path, older_than: float) -> list[Path]:
+    """Delete the temporary files that an interrupted write left in ``folder``: those
+    of :func:`write_atomic` and :func:`save_npz_atomic` (and the ``*.tmp.npz`` of
+    earlier versions) last modified before ``older_than`` (a ``time.time()``), so that
+    a live writer's file is kept. Returns the deleted paths."""
+    removed = []
+    for pattern in (f".*{TEMPORARY_SUFFIX}", "*.tmp.npz"):
+        for path in Path(folder).glob(pattern):
+            with contextlib.suppress(OSError):
+                if path.stat().st_mtime < older_than:
+                    path.unlink()
+                    removed.append(path)
+    return removed
 
 
 def load_average() -> list[float]:

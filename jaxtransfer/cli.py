@@ -22,6 +22,7 @@ import typing
 from pathlib import Path
 
 from jaxtransfer import plugins, sweep_command, tasks
+from jaxtransfer.experiments import watchdog
 
 CACHE_MIN_COMPILE_S = 0.2
 """Programs that compile in less than this are not written to the persistent cache."""
@@ -81,6 +82,13 @@ def _positive(value: str) -> int:
     number = int(value)
     if number < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {number}")
+    return number
+
+
+def _seconds(value: str) -> float:
+    number = float(value)
+    if not number >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {number}")
     return number
 
 
@@ -275,6 +283,14 @@ def _parser() -> argparse.ArgumentParser:
         "use). A one-CPU process runs jaxlib's batched LAPACK kernels inline; two "
         "threads can deadlock in them (docs/safety.md), which the spacecraft's "
         "strategies sweep meets. Unpinned workers are faster otherwise",
+    )
+    sweep.add_argument(
+        "--stall-seconds",
+        type=_seconds,
+        default=watchdog.STALL_S,
+        help="end the sweep with an error when a chunk leaves every thread idle this "
+        "long, or runs 20 times longer than the slowest earlier chunk and at least "
+        f"this long (finished chunks are kept; 0: never; default {watchdog.STALL_S:.0f})",
     )
     sweep.add_argument("--worker", help=argparse.SUPPRESS)  # K/N, set by --workers
     _add_out(sweep, "results/sweeps/<family>")

@@ -128,7 +128,7 @@ def sweep(args: argparse.Namespace, command: str) -> None:
             process = dict(
                 process_index=jax.process_index(), process_count=jax.process_count()
             )
-        _run_pipelined(configs, out, process)
+        _run_pipelined(configs, out, process | dict(stall_s=args.stall_seconds))
         if args.worker is not None or process["process_index"] != 0:
             return
     paths = [out / c.system / c.controller / "arrays.npz" for c in configs]
@@ -153,10 +153,11 @@ def sweep(args: argparse.Namespace, command: str) -> None:
     print(table)
 
 
-def _run_pipelined(configs: list, out: Path, process: dict) -> None:
-    """``run_sweep`` each config in turn while a thread prepares the later ones in
-    order (``runner.prepare``: each context computed, each chunk program traced and
-    compiled): Python's tracing and XLA's compile then overlap the chunks' compute."""
+def _run_pipelined(configs: list, out: Path, options: dict) -> None:
+    """``run_sweep`` each config in turn (with ``options``) while a thread prepares
+    the later ones in order (``runner.prepare``: each context computed, each chunk
+    program traced and compiled): Python's tracing and XLA's compile then overlap the
+    chunks' compute."""
     from jaxtransfer.experiments import run_sweep
     from jaxtransfer.experiments.runner import prepare
 
@@ -164,7 +165,7 @@ def _run_pipelined(configs: list, out: Path, process: dict) -> None:
         ahead = [pool.submit(prepare, config, out) for config in configs]
         try:
             for config, prepared in zip(configs, ahead, strict=True):
-                run_sweep(config, out, prepared=prepared.result(), **process)
+                run_sweep(config, out, prepared=prepared.result(), **options)
         finally:  # an error or interrupt: no more preparing (the current one ends)
             pool.shutdown(cancel_futures=True)
 

@@ -5,6 +5,8 @@ import os
 import shutil
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -12,7 +14,11 @@ import pytest
 
 from jaxtransfer import faults, make
 from jaxtransfer.experiments import ChunkError, SweepConfig, run_sweep
-from jaxtransfer.experiments.summary import fine_tuning_table
+from jaxtransfer.experiments.summary import (
+    fine_tuning_table,
+    strategy_table,
+    summary_table,
+)
 from jaxtransfer.tables import classical_table
 
 
@@ -86,13 +92,25 @@ def test_interrupted_sweep_resumes_to_the_same_arrays(tmp_path):
     chunks = resumed / "spring_mass" / "lqr" / "chunks"
     assert sorted(p.name for p in chunks.iterdir()) == ["chunk_00000.npz"]
     assert not (resumed / "spring_mass" / "lqr" / "arrays.npz").exists()
-    (chunks / "chunk_00001abc.tmp.npz").write_bytes(b"half-written by a killed run")
+    # Half-written files of a killed run, in this version's and an older's naming
+    # (the old one matched *.npz); a live writer's (newer than this process) stays.
+    stale = [chunks / ".chunk_00001.npz.x1.partial", chunks / "chunk_00001abc.tmp.npz"]
+    for path in stale:
+        path.write_bytes(b"half-written by a killed run")
+        os.utime(path, (time.time() - 3600,) * 2)
+    live = chunks / ".chunk_00002.npz.x2.partial"
+    live.write_bytes(b"being written")
 
     computed = []
     summary = run_sweep(
         _config(), resumed, progress_fn=lambda label, done, *_: computed.append(done)
     )
     assert computed == [1, 2, 3]
+    assert not any(p.exists() for p in stale) and live.exists()
+    assert sorted(p.name for p in chunks.glob("*.npz")) == [
+        f"chunk_{i:05d}.npz" for i in range(3)
+    ]
+    live.unlink()
     # The compute time counts the chunk the interrupted run made too; a chunk from
     # before compute times were recorded loads and counts as untimed.
     assert summary["chunk_compute_s"]["chunks_timed"] == 3
@@ -528,3 +546,25 @@ def test_every_committed_sweep_has_the_fingerprint_its_settings_give_today():
         assert fingerprint == summary["finished"]["fingerprint"], path
         checked += 1
     assert checked >= 40
+
+
+def test_a_sweep_whose_every_fault_is_excluded_prints_n_a(tmp_path):
+    """Where both policies diverge on every fault (extreme faults), no rate counts a
+    fault: the tables print "n/a" in its place rather than fail to format it."""
+
+    def no_faults(node):
+        if isinstance(node, dict):
+            return {
+                k: None if k in ("rate", "mean", "median") else no_faults(v)
+                for k, v in node.items()
+            }
+        return [no_faults(v) for v in node] if isinstance(node, list) else node
+
+    committed = "results/sweeps/safe_adaptation/diagonal/spring_mass/lqr/summary.json"
+    summary = no_faults(json.loads(Path(committed).read_text()))
+    path = tmp_path / "spring_mass" / "lqr" / "summary.json"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(summary))
+    strategies = strategy_table([path]).splitlines()[2]
+    assert "n/a / n/a" in strategies and "None" not in strategies
+    assert "n/a" in summary_table([path]).splitlines()[2]

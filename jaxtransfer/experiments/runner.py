@@ -34,7 +34,7 @@ import numpy as np
 from jaxtransfer import _io, tasks
 from jaxtransfer import faults as fault_families
 from jaxtransfer.env import Env
-from jaxtransfer.experiments import faults_csv, progress
+from jaxtransfer.experiments import faults_csv, progress, watchdog
 from jaxtransfer.experiments.adaptation import fault_states
 from jaxtransfer.experiments.base import controller
 from jaxtransfer.experiments.config import SweepConfig
@@ -42,6 +42,8 @@ from jaxtransfer.experiments.summary import summarise
 from jaxtransfer.faults import Fault
 
 _COMPILED: dict[tuple, Callable] = {}
+_STARTED = time.time()
+"""When this process imported the runner: older temporary files are stale."""
 NOT_TRACED = ("family", "faults", "chunk_size")
 """The :class:`SweepConfig` fields that ``per_fault`` never reads (the faults arrive as
 arguments, and a chunk's shape retraces by itself): every other field, the seed
@@ -260,26 +262,57 @@ def _chunk_inputs(chunk: Fault, i: int, total: int, config: SweepConfig) -> tupl
 
 
 class Prepared(NamedTuple):
-    """What :func:`prepare` computed ahead of a sweep: its settings' fingerprint and
-    the controller's context (the chunk program is compiled into JAX's caches)."""
+    """What :func:`prepare` computed ahead of a sweep: its settings' fingerprint, the
+    controller's context and the compiled chunk program."""
 
     fingerprint: str
     context: dict
+    program: Callable
 
 
-def prepare(config: SweepConfig, out: Path) -> Prepared | None:
-    """The context of ``config``'s sweep under ``out``, with its chunk program traced
-    and compiled, for :func:`run_sweep`; ``None`` when the sweep finished earlier
-    under the same settings. Run in a thread while another sweep computes its
-    chunks, the tracing and XLA's compile overlap that computation."""
+def _context_and_program(
+    env: Env, config: SweepConfig, folder: Path, inputs: tuple, verbose: bool
+) -> tuple[dict, Callable]:
+    """The controller's context and the compiled chunk program for chunk ``inputs``,
+    with a line before each and after the compile (``verbose``)."""
+    label = f"{config.system}/{config.controller}" if verbose else None
+    with progress.stage(label, "computing the controller's context"):
+        context = controller(config.controller).context(env, config, folder)
+    what = f"the chunk program ({config.chunk_size} faults)"
+    with progress.stage(label, f"tracing {what}"):
+        lowered = chunk_evaluator(env, config).lower(context, *inputs)
+    with progress.stage(label, f"compiling {what}", _cache_folder()):
+        program = lowered.compile()
+    return context, program
+
+
+def _cache_folder() -> str | None:
+    """JAX's persistent compilation cache folder, ``None`` when it is off."""
+    if not jax.config.jax_enable_compilation_cache:
+        return None
+    return jax.config.jax_compilation_cache_dir
+
+
+def prepare(config: SweepConfig, out: Path, verbose: bool = True) -> Prepared | None:
+    """The context of ``config``'s sweep under ``out`` and its compiled chunk program,
+    for :func:`run_sweep`; ``None`` when the sweep finished earlier under the same
+    settings. Run in a thread while another sweep computes its chunks, the tracing and
+    XLA's compile overlap that computation. ``verbose``: report the compile."""
     env, faults, folder, _, stored = _sweep_state(config, out)
     if stored is not None:
         return None
-    context = controller(config.controller).context(env, config, folder)
     chunk = _chunk(faults, 0, config.chunk_size)
     inputs = _chunk_inputs(chunk, 0, faults.F_A.shape[0], config)
-    chunk_evaluator(env, config).lower(context, *inputs).compile()
-    return Prepared(config.fingerprint(), context)
+    context, program = _context_and_program(env, config, folder, inputs, verbose)
+    return Prepared(config.fingerprint(), context, program)
+
+
+def _stall_hint(folder: Path) -> str:
+    return (
+        f"the finished chunks are kept in {folder / 'chunks'}: rerun the same command "
+        "to resume; if it stalls again, try --workers 2 --pin-workers or a smaller "
+        "--chunk-size, or raise --stall-seconds"
+    )
 
 
 def print_progress(
@@ -316,6 +349,7 @@ def run_sweep(
     poll_s: float = 5.0,
     wait_s: float = 6 * 3600.0,
     prepared: Prepared | None = None,
+    stall_s: float = watchdog.STALL_S,
 ) -> dict | None:
     """Run (or resume) one sweep; returns its summary and writes arrays and summary.
 
@@ -336,6 +370,10 @@ def run_sweep(
 
     ``prepared``: :func:`prepare`'s result for this ``config`` (``None``: the context
     is computed, and the chunk program compiled, when a chunk first needs them).
+    ``stall_s``: a chunk that leaves the process idle that long, or that runs far
+    longer than the earlier ones, ends the process with a one-line error
+    (:mod:`~jaxtransfer.experiments.watchdog`; ``0``: never). Temporary files that
+    an interrupted run left in ``chunks/`` are deleted.
 
     Raises:
         ChunkError: for a corrupt or foreign chunk file.
@@ -368,11 +406,12 @@ def run_sweep(
         summary = summarise(arrays, experiment.summary) | {k: stored[k] for k in kept}
         _io.write_atomic(folder / "summary.json", json.dumps(summary, indent=1) + "\n")
         return summary
-    evaluate_chunk = chunk_evaluator(env, config)
     context = None if prepared is None else prepared.context
+    program = None if prepared is None else prepared.program
     size = config.chunk_size
     n_chunks = -(-total // size)
     t0 = time.perf_counter()
+    _io.remove_stale_temporaries(folder / "chunks", older_than=_STARTED)
     chunks, seconds, others = {}, {}, {}
     for i in range(n_chunks):
         path = folder / "chunks" / f"chunk_{i:05d}.npz"
@@ -390,14 +429,23 @@ def run_sweep(
             others[i] = (path, meta)
             continue
         else:
-            if context is None:
-                context = experiment.context(env, config, folder)
             inputs = _chunk_inputs(chunk, i, total, config)
+            if program is None:
+                context, program = _context_and_program(
+                    env, config, folder, inputs, progress_fn is not None
+                )
             label = f"{config.system}/{config.controller} chunk {i + 1}/{n_chunks}"
             progress.start_chunk(None if progress_fn is None else label)
+            timed = [s for s in seconds.values() if s is not None]
             start = time.perf_counter()
             try:
-                result = jax.block_until_ready(evaluate_chunk(context, *inputs))
+                with watchdog.watch(
+                    label,
+                    _stall_hint(folder),
+                    stall_s,
+                    max(timed) if timed else None,
+                ):
+                    result = jax.block_until_ready(program(context, *inputs))
             finally:
                 progress.start_chunk(None)
             seconds[i] = time.perf_counter() - start

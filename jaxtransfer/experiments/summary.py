@@ -120,16 +120,27 @@ def summarise(arrays: dict, controller_summary=None) -> dict:
 
 
 def _rate(entry: dict | None) -> str:
-    """``"0.55 [0.52, 0.58]"`` from a :func:`~jaxtransfer.metrics.rate`, or "–"."""
-    if not entry or entry.get("rate") is None:
+    """``"0.55 [0.52, 0.58]"`` from a :func:`~jaxtransfer.metrics.rate`; "n/a" where
+    it counted no fault, "–" where there is none."""
+    if not entry:
         return "–"
+    if entry.get("rate") is None:
+        return "n/a"
     low, high = entry["ci"]
     return f"{entry['rate']:.3f} [{low:.3f}, {high:.3f}]"
 
 
+def _value(number: float | None) -> str:
+    """``number`` to three decimals, or "n/a" where no fault counted (every fault of
+    the sweep excluded, as when both policies diverge on all of them)."""
+    return "n/a" if number is None else f"{number:.3f}"
+
+
 def _median(entry: dict | None) -> str:
-    if not entry or entry.get("median") is None:
+    if not entry:
         return "–"
+    if entry.get("median") is None:
+        return "n/a"
     low, high = entry["ci"]
     return f"{entry['median']:.3f} [{low:.3f}, {high:.3f}]"
 
@@ -189,21 +200,23 @@ def strategy_table(paths: list[Path]) -> str:
         for name in names:
             entry = versus[STRATEGY_ARRAYS.get(name, name)]
             cells.append(
-                f"{entry['positive']['rate']:.3f} / {entry['harmful']['rate']:.3f}"
+                f"{_value(entry['positive']['rate'])} / "
+                f"{_value(entry['harmful']['rate'])}"
             )
         selected = gate["selected_vs_source"]
         rho = [f["spearman_jumpstart"] for f in gate["forecasts"].values()]
         rho = [r for r in rho if r is not None]
         cover = [f["coverage"]["rate"] for f in gate["forecasts"].values()]
+        cover = [c for c in cover if c is not None]
         gain = gate["captured_gain"]
         rows.append(
             f"| {Path(path).parent.parent.name} | {Path(path).parent.name} | "
             + " | ".join(cells)
             + f" | {_rate(selected['harmful'])} | {_rate(selected['positive'])} | "
-            + ("–" if gain["mean"] is None else f"{gain['mean']:.3f}")
+            + _value(gain["mean"])
             + f" | {_rate(gate['keeps_pi_s_where_a_candidate_is_better'])} | "
-            + (f"{min(rho):.3f}" if rho else "–")
-            + f" | {min(cover):.2f}–{max(cover):.2f} |"
+            + (_value(min(rho)) if rho else "n/a")
+            + (f" | {min(cover):.2f}–{max(cover):.2f} |" if cover else " | n/a |")
         )
     if not rows:
         return ""
