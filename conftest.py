@@ -1,13 +1,27 @@
 """Suite-wide JAX strictness (equinox's conftest): no silent dtype or rank promotion."""
 
+import atexit
 import importlib.util
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault(
     "OPENBLAS_NUM_THREADS", "1"
 )  # small SciPy solves under contention
+
+# One persistent compilation cache for the whole run, empty at its start: the tests,
+# both xdist workers (which inherit this environment) and the CLI processes the
+# tests start share the programs they compile, and none reads or fills the user's
+# own cache (~/.cache/jaxtransfer/jax), so a run's time does not depend on it.
+if "PYTEST_XDIST_WORKER" not in os.environ and not os.environ.get(
+    "JAX_COMPILATION_CACHE_DIR"
+):
+    _cache = tempfile.mkdtemp(prefix="jaxtransfer-tests-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

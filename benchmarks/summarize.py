@@ -990,7 +990,61 @@ def reproduce_section() -> list[str]:
     return [*lines, ""]
 
 
+def default_sweep_section(result: dict) -> list[str]:
+    """Issue 44: the default ``jaxtransfer sweep``, cold and warm."""
+    lines = [
+        "## The default sweep, cold and warm (`default_sweep.py`)",
+        "",
+        f"{provenance(result)}; `jaxtransfer sweep` with no options (five systems, "
+        "LQR, every strategy, 1024 faults), from the checkout "
+        f"`{result['source']}`, a fresh process and `--out` each. Targets: cold <= 180 s, "
+        "warm <= 60 s.",
+        "",
+        "| run | s | cores | peak RSS MiB | chunk compute s by system | met | load |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, run in result["runs"].items():
+        chunks = ", ".join(f"{k} {v}" for k, v in run["chunk_compute_s"].items())
+        target = {"cold": 180.0, "warm": 60.0}[name]
+        lines.append(
+            f"| {name} | {run['s']} | {run['cores']} | {run['peak_rss_mb']} | {chunks} "
+            f"| {met(run['s'], target, higher=False)} | {figure_mark(run)} |"
+        )
+    return [*lines, ""]
+
+
+def lapack_inline_section(result: dict) -> list[str]:
+    """Issue 44: what the LAPACK guard costs, and the hang it prevents."""
+    lines = [
+        "## The LAPACK guard's cost (`lapack_inline.py`)",
+        "",
+        f"{provenance(result)}; a fresh process per mode, compile cache off. "
+        "`guarded`: the library (batched LAPACK calls lowered as loops over "
+        "sub-batches under jaxlib's split); `plain`: jax's own lowering; "
+        "`one_thread`: XLA's pool held to one thread (`NPROC=1`), where jaxlib runs "
+        "every batch inline.",
+        "",
+        "| program/mode | lower s | compile s | StableHLO MB | first call s | warm s "
+        "| load |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for program, modes in result["programs"].items():
+        for mode, row in modes.items():
+            if row["hung"]:
+                lines.append(
+                    f"| {program}/{mode} | hung: no result within {row['timeout_s']:.0f} "
+                    "s | | | | | |"
+                )
+                continue
+            cells = [row[k] for k in ("lower_s", "compile_s", "stablehlo_mb")]
+            cells += [row["first_call_s"], row["warm_s"], figure_mark(row)]
+            lines.append(f"| {program}/{mode} | " + " | ".join(map(str, cells)) + " |")
+    return [*lines, ""]
+
+
 SECTIONS = (
+    ("default_sweep", default_sweep_section),
+    ("lapack_inline", lapack_inline_section),
     ("soa_rollout", soa_section),
     ("stages_once", stages_once_section),
     ("lqr_sweep", lqr_section),

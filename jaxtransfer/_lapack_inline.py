@@ -137,4 +137,12 @@ def install() -> None:
         )
 
 
+def uninstall() -> None:
+    """Restore jax's own CPU lowerings (for a benchmark of what :func:`install`
+    costs; a program lowered without it can hang on jaxlib < 0.11.1)."""
+    for primitive, entry in _installed.items():
+        mlir.register_lowering(primitive, entry.rule, platform="cpu")
+    _installed.clear()
+
+
 install()

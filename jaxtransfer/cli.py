@@ -280,9 +280,7 @@ def _parser() -> argparse.ArgumentParser:
         "--pin-workers",
         action="store_true",
         help="with --workers: pin worker k to CPU k (mod the CPUs this process may "
-        "use). A one-CPU process runs jaxlib's batched LAPACK kernels inline; two "
-        "threads can deadlock in them (docs/safety.md), which the spacecraft's "
-        "strategies sweep meets. Unpinned workers are faster otherwise",
+        "use); unpinned workers are faster",
     )
     sweep.add_argument(
         "--stall-seconds",

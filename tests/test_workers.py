@@ -14,6 +14,14 @@ STRATEGY = (
 )
 
 
+def _own_cache(tmp_path) -> dict:
+    """The environment of a CLI that keeps its own compile cache in ``tmp_path``
+    (the suite's shared cache, which would take precedence, left out)."""
+    env = dict(os.environ, JAXTRANSFER_CACHE_DIR=str(tmp_path / "cache"))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    return env
+
+
 def _sweep(out, *extra, env=None):
     return subprocess.run(
         [
@@ -45,7 +53,7 @@ def _arrays(path):
 
 
 def test_two_workers_give_the_arrays_of_one(tmp_path):
-    env = dict(os.environ, JAXTRANSFER_CACHE_DIR=str(tmp_path / "cache"))
+    env = _own_cache(tmp_path)
     one = _sweep(tmp_path / "one", "--workers", "1", env=env)
     two = _sweep(tmp_path / "two", "--workers", "2", env=env)
     assert one.returncode == 0, one.stderr
@@ -68,7 +76,7 @@ def test_two_workers_give_the_arrays_of_one(tmp_path):
 
 
 def test_workers_refuse_devices_and_the_cache_can_be_turned_off(tmp_path):
-    env = dict(os.environ, JAXTRANSFER_CACHE_DIR=str(tmp_path / "cache"))
+    env = _own_cache(tmp_path)
     proc = _sweep(tmp_path / "a", "--workers", "2", "--devices", "2", env=env)
     assert proc.returncode == 2
     assert "--workers does not combine with --devices" in proc.stderr

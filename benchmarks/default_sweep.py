@@ -1,0 +1,57 @@
+"""The main job as a new user meets it: ``jaxtransfer sweep`` with no options.
+
+Every system, every strategy, 1024 faults, each run in a fresh process on a fresh
+``--out``: first with an empty persistent compilation cache (``cold``), then with the
+cache that run filled (``warm``). Per run: the wall time, peak RSS and cores used,
+and per system the compute seconds of its chunks (``chunk_compute_s`` of its
+``summary.json``). ``--source`` names the checkout to run (default: this one; give
+a fresh clone for the issue's measurement).
+
+    python benchmarks/default_sweep.py --out results/benchmarks/default_sweep.json
+"""
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, finish, provenance, run_process  # noqa: E402
+
+
+def run(source: Path, out: Path, cache: Path) -> dict:
+    """One default sweep from ``source`` into ``out`` with the compile cache
+    ``cache``: its :func:`run_process` figure and each system's chunk seconds."""
+    env = dict(os.environ, JAXTRANSFER_CACHE_DIR=str(cache), PYTHONPATH=str(source))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    command = [sys.executable, "-m", "jaxtransfer.cli", "sweep", "--out", str(out)]
+    figure = run_process(command, env=env, timeout=3600)
+    chunks = {}
+    for summary in sorted(out.glob("*/*/summary.json")):
+        system = summary.parent.parent.name
+        chunks[system] = json.loads(summary.read_text())["chunk_compute_s"]["total"]
+    return figure | {"chunk_compute_s": chunks}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--source", type=Path, default=ROOT)
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args()
+    result = provenance() | {"source": str(args.source.resolve())}
+    with tempfile.TemporaryDirectory(prefix="jaxtransfer-default-sweep-") as tmp:
+        cache = Path(tmp) / "cache"
+        result["runs"] = {
+            name: run(args.source, Path(tmp) / name, cache) for name in ("cold", "warm")
+        }
+    finish(result)
+    text = json.dumps(result, indent=1)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
