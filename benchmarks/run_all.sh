@@ -39,8 +39,22 @@ for K in 5 10; do
         --strategy-flags "--buffer-episodes 1 --states-per-fault true --forecast-episodes $K" \
         --out $OUT/lqr_sweep_strategies_forecast$K.json
 done
-# What bounds targets 2-3: context, tracing and XLA compile of one chunk, per system.
-$PY benchmarks/compile_profile.py --faults 256 --out $OUT/compile_profile.json
+# Issue 44: the default sweep from a fresh clone, cold and warm; what the LAPACK guard
+# costs (and the hang without it); the test suite's time and its compile share.
+git clone -q . "${TMPDIR:-/tmp}/jaxtransfer-fresh-clone"
+$PY benchmarks/default_sweep.py --source "${TMPDIR:-/tmp}/jaxtransfer-fresh-clone" \
+    --out $OUT/default_sweep.json
+rm -rf "${TMPDIR:-/tmp}/jaxtransfer-fresh-clone"
+$PY benchmarks/lapack_inline.py --timeout 60 --out $OUT/lapack_inline.json
+$PY benchmarks/suite_profile.py --out $OUT/suite_profile.json
+# Context, tracing, XLA compile and HLO size of every system's LQR chunk program at
+# the default chunk size, with and without the strategies; the spacecraft's per
+# strategy.
+$PY benchmarks/compile_profile.py --systems temperature spring_mass pendulum cartpole \
+    spacecraft --strategies none all --faults 512 --out $OUT/compile_profile.json
+$PY benchmarks/compile_profile.py --systems spacecraft \
+    --strategies plain executed nonlinear ce refined --faults 512 \
+    --out $OUT/compile_profile_spacecraft_strategies.json
 # Issue 12: each strategy's own cost per chunk, with the forecast of five states.
 $PY benchmarks/compile_profile.py --faults 256 \
     --strategies none plain executed nonlinear ce refined all \

@@ -697,14 +697,16 @@ def stages_once_section(result: dict) -> list[str]:
 
 
 def compile_section(result: dict) -> list[str]:
+    spacecraft = any(key.startswith("spacecraft/") for key in result["profiles"])
+    faults = " (the spacecraft's: actuator faults)" if spacecraft else ""
     lines = [
         "## What a cold process pays before the first result (`compile_profile.py`)",
         "",
         f"{provenance(result)}; one LQR chunk of {result['faults']} diagonal faults per "
-        f"system{_config_note(result)}, a fresh process each, persistent compilation "
-        "cache off. Tracing "
-        "(lower) is paid by every process, cached or not; the cache saves the XLA "
-        "compile.",
+        f"system{faults}{_config_note(result)}, a fresh "
+        "process each, persistent compilation cache off. Tracing (lower) is paid by "
+        "every process, cached or not; the cache saves the XLA compile. Target (issue "
+        "44): every chunk program's optimised HLO <= 2 MB.",
         "",
         "| system/strategy | process s | import s | context s | lower s | XLA compile s "
         "| first run s | warm s | StableHLO MB | HLO MB | while loops | peak RSS MB "
@@ -734,8 +736,7 @@ def compile_section(result: dict) -> list[str]:
             "",
             f"`--strategy {strategy}`, summed over {len(rows)} systems: context "
             f"{total['context_s']:.1f} s, tracing {total['lower_s']:.1f} s, XLA compile "
-            f"{total['compile_s']:.1f} s, before any fault is evaluated (target 2 is "
-            "15 s for the whole cold sweep).",
+            f"{total['compile_s']:.1f} s, before any fault is evaluated.",
         ]
     return [*lines, ""]
 
@@ -1042,7 +1043,30 @@ def lapack_inline_section(result: dict) -> list[str]:
     return [*lines, ""]
 
 
+def suite_profile_section(result: dict) -> list[str]:
+    """Issue 44: the test suite's time, and how much of it is JAX compiling."""
+    totals = result["totals_s"]
+    lines = [
+        "## The test suite's time (`suite_profile.py`)",
+        "",
+        f"{provenance(result)}; `{result['pytest']}`: {result['last_line']} in "
+        f"{result['suite_wall_s']} s of wall time (target <= 360 s), "
+        f"{totals.get('test_s', 0)} s of test time over both workers, of which JAX "
+        f"traced for {totals.get('trace_s', 0)} s, lowered for "
+        f"{totals.get('lower_s', 0)} s and compiled for {totals.get('compile_s', 0)} "
+        "s in the workers' own processes (CLI subprocesses not counted).",
+        "",
+        "| slowest tests | s | trace s | lower s | XLA compile s |",
+        "|---|---|---|---|---|",
+    ]
+    for name, row in result["slowest"].items():
+        cells = [row.get(k, 0.0) for k in ("test_s", "trace_s", "lower_s", "compile_s")]
+        lines.append(f"| `{name}` | " + " | ".join(f"{c:.1f}" for c in cells) + " |")
+    return [*lines, ""]
+
+
 SECTIONS = (
+    ("suite_profile", suite_profile_section),
     ("default_sweep", default_sweep_section),
     ("lapack_inline", lapack_inline_section),
     ("soa_rollout", soa_section),
@@ -1053,6 +1077,7 @@ SECTIONS = (
     ("lqr_sweep_strategies_forecast5", strategies_section),
     ("lqr_sweep_strategies_forecast10", strategies_section),
     ("compile_profile", compile_section),
+    ("compile_profile_spacecraft_strategies", compile_section),
     ("compile_profile_forecast5", compile_section),
     ("numpy_sweep", numpy_sweep_section),
     ("mpc_numpy", mpc_numpy_section),

@@ -5,8 +5,9 @@ Before 0.11.1, jaxlib splits a batched LAPACK call worth more than
 thread until they finish (``ParallelBatchMap`` in ``jaxlib/cpu/lapack_kernels.cc``).
 Two such calls running at once on a two-thread pool leave no thread to run the tasks,
 and the program never returns: the default ``jaxtransfer sweep`` met it in the
-spacecraft's chunk program, and ``../shared/diagnostics/lapack_deadlock.py`` (six
-branches of batched ``eigh`` and ``svd``) meets it on its first call.
+spacecraft's chunk program, and six independent branches of batched ``eigh`` and
+``svd`` in one jitted function meet it on their first call
+(``tests/test_never_hangs.py``).
 
 :func:`install` re-registers the CPU lowering of every LAPACK primitive. A batch that
 jaxlib would split is lowered as a loop (``lax.map``) over sub-batches that each stay
@@ -132,16 +133,17 @@ def install() -> None:
         if core is None:
             continue
         _installed[primitive] = entry
-        mlir.register_lowering(
-            primitive, _inline_rule(primitive, core, entry.rule), platform="cpu"
-        )
+        rule = _inline_rule(primitive, core, entry.rule)
+        mlir.register_lowering(primitive, rule, platform="cpu", inline=entry.inline)
 
 
 def uninstall() -> None:
     """Restore jax's own CPU lowerings (for a benchmark of what :func:`install`
     costs; a program lowered without it can hang on jaxlib < 0.11.1)."""
     for primitive, entry in _installed.items():
-        mlir.register_lowering(primitive, entry.rule, platform="cpu")
+        mlir.register_lowering(
+            primitive, entry.rule, platform="cpu", inline=entry.inline
+        )
     _installed.clear()
 
 
