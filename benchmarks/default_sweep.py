@@ -5,7 +5,9 @@ Every system, every strategy, 1024 faults, each run in a fresh process on a fres
 cache that run filled (``warm``). Per run: the wall time, peak RSS and cores used,
 and per system the compute seconds of its chunks (``chunk_compute_s`` of its
 ``summary.json``). ``--source`` names the checkout to run (default: this one; give
-a fresh clone for the issue's measurement).
+a fresh clone for the issue's measurement); ``--keep`` copies the cold run's
+folder there (to compare with the committed ``results/sweeps/diagonal``,
+``sweep_agreement.py``).
 
     python benchmarks/default_sweep.py --out results/benchmarks/default_sweep.json
 """
@@ -13,6 +15,7 @@ a fresh clone for the issue's measurement).
 import argparse
 import json
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -39,13 +42,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--source", type=Path, default=ROOT)
     parser.add_argument("--out", type=Path)
+    parser.add_argument("--keep", type=Path, help="copy the cold run's folder here")
     args = parser.parse_args()
+    if args.keep and args.keep.exists():
+        parser.error(f"--keep {args.keep} exists")
     result = provenance() | {"source": str(args.source.resolve())}
     with tempfile.TemporaryDirectory(prefix="jaxtransfer-default-sweep-") as tmp:
         cache = Path(tmp) / "cache"
         result["runs"] = {
             name: run(args.source, Path(tmp) / name, cache) for name in ("cold", "warm")
         }
+        if args.keep:
+            shutil.copytree(Path(tmp) / "cold", args.keep)
     finish(result)
     text = json.dumps(result, indent=1)
     print(text)

@@ -81,8 +81,11 @@ def main() -> None:
             command, cwd=ROOT, env=env, capture_output=True, text=True
         )
         wall = time.perf_counter() - start
+        # Each xdist worker's file has its tests' compile events; the controller's
+        # (main.json) repeats their durations without them.
+        paths = sorted(Path(folder).glob("gw*.json")) or [Path(folder) / "main.json"]
         tests = {}
-        for path in Path(folder).glob("*.json"):
+        for path in paths:
             tests |= json.loads(path.read_text())
     totals = collections.Counter()
     for row in tests.values():

@@ -144,16 +144,18 @@ def test_executed_and_nonlinear_episodes_take_the_batch_last_layout_unchanged(na
         )
 
 
-def test_candidates_sharing_a_policy_forecast_as_each_alone():
-    """π_s and CE (one linear feedback, two gains) go through one ``vmap``; the
-    executed transform alone: each forecast equals :func:`forecast` of it alone, to
+def test_candidates_sharing_a_policy_forecast_and_evaluate_as_each_alone():
+    """π_s and CE (one linear feedback, two gains) go through one ``vmap``, the
+    executed transform alone, each with its evaluation on ``P_t`` in the same batch
+    of episodes as its forecast where it has no ``realised`` one: each forecast
+    equals :func:`forecast` of it alone and each evaluation its own episodes, to
     float32 round-off."""
     env = jaxtransfer.make("pendulum", "clean")
     A, B = jaxtransfer.linearize(env.system)
     K = jaxtransfer.lqr(A, B, env.Q, 1.0)[0]
     executed = strategies.make_executed_policy(linear_feedback, env.action_limit)
     candidates = {
-        "source": gate.Candidate(linear_feedback, K),
+        "source": gate.Candidate(linear_feedback, K, (jnp.zeros(3), False)),
         "ce": gate.Candidate(linear_feedback, 1.3 * K),
         "executed": gate.Candidate(executed, (K, Transform(S=0.1 * K, M=jnp.eye(1)))),
     }
@@ -162,18 +164,28 @@ def test_candidates_sharing_a_policy_forecast_as_each_alone():
         F_A=jnp.asarray(np.eye(2) + 0.1 * rng.standard_normal((3, 2, 2)), jnp.float32),
         F_B=jnp.asarray(np.eye(2) + 0.1 * rng.standard_normal((3, 2, 2)), jnp.float32),
     )
+    fault = Fault(F_A=1.2 * jnp.eye(2), F_B=-0.6 * jnp.eye(2))
     x0s = jaxtransfer.initial_states(env, 4, seed=1)
-    together = jax.jit(lambda m: gate.forecast_candidates(env, candidates, m, x0s))(
-        models
-    )
-    assert set(together) == set(candidates)
+    x0s_eval = jaxtransfer.initial_states(env, 3, seed=2)
+    forecasts, realised = jax.jit(
+        lambda m: gate.run_candidates(
+            env, candidates, m, x0s, evaluation=(fault, x0s_eval, None)
+        )
+    )(models)
+    assert set(forecasts) == set(candidates)
+    assert set(realised) == {"ce", "executed"}  # source has its own
     for name, c in candidates.items():
         alone = jax.jit(lambda m, c=c: gate.forecast(env, c.policy, c.params, m, x0s))(
             models
         )
-        np.testing.assert_allclose(together[name].returns, alone.returns, rtol=1e-5)
-        np.testing.assert_allclose(together[name].draws, alone.draws, rtol=1e-5)
-    assert not np.allclose(together["source"].returns, together["ce"].returns)
+        np.testing.assert_allclose(forecasts[name].returns, alone.returns, rtol=1e-5)
+        np.testing.assert_allclose(forecasts[name].draws, alone.draws, rtol=1e-5)
+        if name in realised:
+            own = jaxtransfer.evaluate(env, c.policy, c.params, fault, x0s_eval)
+            np.testing.assert_allclose(realised[name][0], own, rtol=1e-5)
+            assert not realised[name][1]
+    assert not np.allclose(forecasts["source"].returns, forecasts["ce"].returns)
+    assert not np.allclose(realised["ce"][0], forecasts["ce"].returns[:3])
 
 
 def test_refinement_does_not_lower_the_model_return():

@@ -9,6 +9,7 @@ iLQR and box-QP iterations at every step of every episode).
 """
 
 import jax
+import jax.numpy as jnp
 
 from jaxtransfer.env import Env
 from jaxtransfer.experiments.adaptation import Adaptation, SourceModel
@@ -25,7 +26,7 @@ from jaxtransfer.experiments.strategies import (
 from jaxtransfer.faults import Fault
 from jaxtransfer.identify import structural_rank
 from jaxtransfer.rollout import AnyPolicy, noise_keys
-from jaxtransfer.transform import make_transformed_policy
+from jaxtransfer.transform import Transform, make_transformed_policy
 
 OPTIONS = (
     "strategy",
@@ -134,6 +135,10 @@ def evaluate(
     limit = env.action_limit
     transformed = make_transformed_policy(policy)
     identified = adaptation.identified
+    unchanged = Transform(
+        S=jnp.zeros_like(identified.S),
+        M=jnp.eye(identified.M.shape[-1], dtype=identified.M.dtype),
+    )
     gate = gate_settings(env, config)
     structured = structured_estimate(env, adaptation.buffer, rcond=gate.rcond)
     estimate = structured[0]
@@ -181,7 +186,9 @@ def evaluate(
         fault,
         context["x0s"],
         context["x0s_forecast"],
-        Candidate(policy, params, realised["source"]),
+        # pi_s as the transform that changes nothing (u = 0 x + I u_s, the same
+        # actions), so that it forecasts in one loop with plain and refined.
+        Candidate(transformed, (params, unchanged), realised["source"]),
         candidates,
         adaptation.buffer,
         structured,

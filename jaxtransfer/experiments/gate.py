@@ -87,35 +87,82 @@ def forecast(
     return Forecast(returns=returns[0], draws=returns[1:].mean(-1))
 
 
-def forecast_candidates(
+def run_candidates(
     env: Env,
     candidates: dict[str, "Candidate"],
     models: Fault,
-    x0s: jax.Array,
-    keys: jax.Array | None = None,
+    x0s_forecast: jax.Array,
+    forecast_keys: jax.Array | None = None,
+    evaluation: tuple | None = None,
     *,
     clip: bool = True,
-) -> dict[str, Forecast]:
-    """:func:`forecast` of each of ``candidates``, those with the same policy function
-    and params structure as one rollout ``vmap``-ped over their stacked params (the
-    LQR's ``source`` and ``ce``, and ``plain`` and ``refined``): one loop where there
-    were several, which XLA compiles once."""
+) -> tuple[dict[str, Forecast], dict[str, tuple]]:
+    """:func:`forecast` of each of ``candidates`` and, given ``evaluation = (fault,
+    x0s: (E, n), keys: (E,) or None)``, the evaluation on ``P_t`` of each without a
+    ``realised`` one: ``(forecasts, realised)``, ``realised[name] = (returns: (E,),
+    diverged)``.
+
+    Candidates with the same policy function and params structure (the LQR's
+    ``source`` and ``ce``, and ``plain`` and ``refined``) run as one rollout
+    ``vmap``-ped over their stacked params, and a group's episodes, its evaluation
+    (where one of them needs it) and its forecast on every model from every forecast
+    state, as one flat batch of episodes: one loop where there were up to two a
+    candidate, which XLA compiles once. Each result equals the candidate's own
+    :func:`forecast` and evaluation to float32 round-off."""
+    count = jax.tree.leaves(models)[0].shape[0]
+    states = x0s_forecast.shape[0]
+    flat = {  # model j's episodes from the forecast states are j * states + k
+        "fault": jax.tree.map(lambda a: jnp.repeat(a, states, axis=0), models),
+        "x0": jnp.concatenate([x0s_forecast] * count),
+        "key": None
+        if forecast_keys is None
+        else jnp.concatenate([forecast_keys] * count),
+    }
     groups: dict = {}
     for name, candidate in candidates.items():
         leaves, tree = jax.tree.flatten(candidate.params)
         shapes = tuple((jnp.shape(a), jnp.result_type(a)) for a in leaves)
         groups.setdefault((candidate.policy, tree, shapes), []).append(name)
-    out = {}
+    forecasts, realised = {}, {}
     for (policy, *_), names in groups.items():
+        unevaluated = [n for n in names if candidates[n].realised is None]
+        episodes, evaluated = flat, 0
+        if evaluation is not None and unevaluated:
+            fault, x0s, keys = evaluation
+            evaluated = x0s.shape[0]
+            fault = jax.tree.map(
+                lambda a: jnp.broadcast_to(a, (evaluated, *a.shape)), fault
+            )
+            episodes = jax.tree.map(
+                lambda a, b: jnp.concatenate([a, b]),
+                {"fault": fault, "x0": x0s, "key": keys},
+                flat,
+            )
         params = jax.tree.map(
             lambda *p: jnp.stack(p), *(candidates[n].params for n in names)
         )
-        stacked = jax.vmap(
-            lambda p: forecast(env, policy, p, models, x0s, keys, clip=clip)  # noqa: B023
-        )(params)
+        run = lambda p, fault, x0, key: episode_return(  # noqa: E731
+            env,
+            policy,
+            p,
+            fault,
+            x0,
+            clip=clip,
+            key=key,  # noqa: B023
+        )
+        per_candidate = lambda p: jax.vmap(run, (None, 0, 0, 0))(  # noqa: E731
+            p,
+            episodes["fault"],
+            episodes["x0"],
+            episodes["key"],  # noqa: B023
+        )
+        returns, hit = jax.vmap(per_candidate)(params)
+        on_models = returns[:, evaluated:].reshape(len(names), count, states)
         for i, name in enumerate(names):
-            out[name] = Forecast(stacked.returns[i], stacked.draws[i])
-    return out
+            forecasts[name] = Forecast(on_models[i, 0], on_models[i, 1:].mean(-1))
+            if name in unevaluated and evaluated:
+                realised[name] = (returns[i, :evaluated], hit[i, :evaluated].any())
+    return forecasts, realised
 
 
 def sampling_factor(states: int, episodes: int = 0) -> float:
@@ -258,15 +305,6 @@ def run_strategies(
     episodes = x0s.shape[0]
     eval_keys, forecast_keys = (None, None) if noise is None else noise
 
-    def realise(candidate: Candidate):
-        if candidate.realised is not None:
-            return candidate.realised
-        run = lambda x0, k: episode_return(  # noqa: E731
-            env, candidate.policy, candidate.params, fault, x0, clip=clip, key=k
-        )
-        returns, hit = jax.vmap(run)(x0s, eval_keys)
-        return returns, hit.any()
-
     estimate, fit = structured
     weights = bootstrap_weights(key, buffer.valid, gate.bootstrap)
     refits, _ = jax.vmap(
@@ -281,10 +319,15 @@ def run_strategies(
         "structured_residual": fit.residual,
     }
     everyone = {"source": source, **candidates}
-    forecasts = forecast_candidates(
-        env, everyone, models, x0s_forecast, forecast_keys, clip=clip
+    forecasts, realised = run_candidates(
+        env,
+        everyone,
+        models,
+        x0s_forecast,
+        forecast_keys,
+        (fault, x0s, eval_keys),
+        clip=clip,
     )
-    realised = {}
     for name, candidate in everyone.items():
         low, high = interval(forecasts[name], episodes, gate.width)
         out |= {
@@ -294,9 +337,10 @@ def run_strategies(
             f"forecast_{name}_draws": forecasts[name].draws,
             f"forecast_{name}_returns": forecasts[name].returns,
         }
-        realised[name] = realise(candidate)
         if candidate.realised is None and name != "source":
             out[f"returns_{name}"], out[f"diverged_{name}"] = realised[name]
+        else:
+            realised.setdefault(name, candidate.realised)
     names = list(candidates)
     stacked = jax.tree.map(lambda *f: jnp.stack(f), *(forecasts[n] for n in names))
     tolerance = lambda J: metrics.REL_TOL * jnp.abs(J) + metrics.ABS_TOL  # noqa: E731
