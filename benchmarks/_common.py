@@ -159,7 +159,12 @@ def figure(seconds: float, load_start: float, load_end: float, **extra) -> dict:
     }
 
 
-def run_process(command: list[str], env: dict | None = None, timeout: float = 1800.0):
+def run_process(
+    command: list[str],
+    env: dict | None = None,
+    timeout: float = 1800.0,
+    cwd: Path | None = None,
+):
     """Run ``command`` to completion: ``figure(wall_s, ..., peak_rss_mb=..., cpu_s=...,
     cores=...)``.
 
@@ -174,7 +179,12 @@ def run_process(command: list[str], env: dict | None = None, timeout: float = 18
     load_start = load()
     start = time.perf_counter()
     with subprocess.Popen(
-        command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        command,
+        env=env,
+        cwd=cwd,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
     ) as child:
         deadline = start + timeout
         while True:

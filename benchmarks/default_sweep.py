@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -30,7 +31,10 @@ def run(source: Path, out: Path, cache: Path) -> dict:
     env = dict(os.environ, JAXTRANSFER_CACHE_DIR=str(cache), PYTHONPATH=str(source))
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     command = [sys.executable, "-m", "jaxtransfer.cli", "sweep", "--out", str(out)]
-    figure = run_process(command, env=env, timeout=3600)
+    # From the checkout itself: ``python -m`` puts the working directory first on
+    # sys.path, ahead of PYTHONPATH, so run anywhere else it could import another
+    # checkout's jaxtransfer.
+    figure = run_process(command, env=env, timeout=3600, cwd=source)
     chunks = {}
     for summary in sorted(out.glob("*/*/summary.json")):
         system = summary.parent.parent.name
@@ -46,7 +50,16 @@ def main() -> None:
     args = parser.parse_args()
     if args.keep and args.keep.exists():
         parser.error(f"--keep {args.keep} exists")
-    result = provenance() | {"source": str(args.source.resolve())}
+    source_commit = subprocess.run(
+        ["git", "-C", str(args.source), "rev-parse", "--short", "HEAD"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    result = provenance() | {
+        "source": str(args.source.resolve()),
+        "source_commit": source_commit,
+    }
     with tempfile.TemporaryDirectory(prefix="jaxtransfer-default-sweep-") as tmp:
         cache = Path(tmp) / "cache"
         result["runs"] = {

@@ -40,21 +40,23 @@ for K in 5 10; do
         --out $OUT/lqr_sweep_strategies_forecast$K.json
 done
 # Issue 44: the default sweep from a fresh clone, cold and warm; what the LAPACK guard
-# costs (and the hang without it); the test suite's time and its compile share.
+# costs (and the hang without it); the test suite's time and its compile share; the
+# LQR sweep of 4 systems x 4096 faults, --strategy none, against NumPy.
 git clone -q . "${TMPDIR:-/tmp}/jaxtransfer-fresh-clone"
 $PY benchmarks/default_sweep.py --source "${TMPDIR:-/tmp}/jaxtransfer-fresh-clone" \
     --out $OUT/default_sweep.json
 rm -rf "${TMPDIR:-/tmp}/jaxtransfer-fresh-clone"
 $PY benchmarks/lapack_inline.py --timeout 60 --out $OUT/lapack_inline.json
 $PY benchmarks/suite_profile.py --out $OUT/suite_profile.json
+$PY benchmarks/lqr_sweep.py --faults 4096 \
+    --skip stages,workers,devices,scaling,memory,strategies --out $OUT/lqr_sweep_none.json
 # Context, tracing, XLA compile and HLO size of every system's LQR chunk program at
-# the default chunk size, with and without the strategies; the spacecraft's per
-# strategy.
+# the default chunk size, with and without the strategies; the while loops and
+# source lines that make the pendulum's HLO.
 $PY benchmarks/compile_profile.py --systems temperature spring_mass pendulum cartpole \
     spacecraft --strategies none all --faults 512 --out $OUT/compile_profile.json
-$PY benchmarks/compile_profile.py --systems spacecraft \
-    --strategies plain executed nonlinear ce refined --faults 512 \
-    --out $OUT/compile_profile_spacecraft_strategies.json
+$PY benchmarks/hlo_anatomy.py --system pendulum --strategy all \
+    --out $OUT/hlo_anatomy_pendulum.json
 # Issue 12: each strategy's own cost per chunk, with the forecast of five states.
 $PY benchmarks/compile_profile.py --faults 256 \
     --strategies none plain executed nonlinear ce refined all \

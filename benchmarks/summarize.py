@@ -842,6 +842,16 @@ def lqr_section(lqr: dict) -> list[str]:
     return lines
 
 
+def lqr_none_section(result: dict) -> list[str]:
+    """Issue 44's row: :func:`lqr_section` of the library and NumPy runs alone."""
+    lines = lqr_section(result)
+    lines[0] = (
+        "## Issue 44's LQR sweep: 4 systems x 4096 faults, `--strategy none`, against "
+        "NumPy (`lqr_sweep.py`, library and NumPy sections alone)"
+    )
+    return [*lines[:2], "Targets: cold <= 25 s, cached <= 12 s.", "", *lines[2:]]
+
+
 def _strategies_line(st: dict) -> str:
     return (
         f"Safe-adaptation strategies, issue 12's cost (`{st['command']}`; target: "
@@ -998,8 +1008,8 @@ def default_sweep_section(result: dict) -> list[str]:
         "",
         f"{provenance(result)}; `jaxtransfer sweep` with no options (five systems, "
         "LQR, every strategy, 1024 faults), from the checkout "
-        f"`{result['source']}`, a fresh process and `--out` each. Targets: cold <= 180 s, "
-        "warm <= 60 s.",
+        f"`{result['source']}` (commit {result.get('source_commit', 'not recorded')}), "
+        "a fresh process and `--out` each. Targets: cold <= 180 s, warm <= 60 s.",
         "",
         "| run | s | cores | peak RSS MiB | chunk compute s by system | met | load |",
         "|---|---|---|---|---|---|---|",
@@ -1065,6 +1075,29 @@ def suite_profile_section(result: dict) -> list[str]:
     return [*lines, ""]
 
 
+def hlo_anatomy_section(result: dict) -> list[str]:
+    """Issue 44: the while loops and source lines that make a chunk program's HLO."""
+    lines = [
+        "## What a chunk program's HLO is made of (`hlo_anatomy.py`)",
+        "",
+        f"{provenance(result)}; the LQR chunk of {result['faults']} faults, "
+        f"{result['system']}, `--strategy {result['strategy']}`: "
+        f"{result['hlo_mb']} MB of optimised HLO, {len(result['loops'])} while loops "
+        "(a loop's MB counts what its body reaches, nested loops included).",
+        "",
+        "| while loop (vmap levels) | MB | source |",
+        "|---|---|---|",
+    ]
+    for loop in result["loops"]:
+        if loop["mb"] >= 0.05:
+            site = loop["sites"][0] if loop["sites"] else ""
+            lines.append(f"| `{loop['op_name']}` | {loop['mb']} | `{site}` |")
+    lines += ["", "| source line | MB | share |", "|---|---|---|"]
+    for site, row in result["lines"].items():
+        lines.append(f"| `{site}` | {row['mb']} | {row['share']:.1%} |")
+    return [*lines, ""]
+
+
 SECTIONS = (
     ("suite_profile", suite_profile_section),
     ("default_sweep", default_sweep_section),
@@ -1072,12 +1105,14 @@ SECTIONS = (
     ("soa_rollout", soa_section),
     ("stages_once", stages_once_section),
     ("lqr_sweep", lqr_section),
+    ("lqr_sweep_none", lqr_none_section),
     ("lqr_sweep_workers", workers_section),
     ("lqr_sweep_strategies_default", strategies_section),
     ("lqr_sweep_strategies_forecast5", strategies_section),
     ("lqr_sweep_strategies_forecast10", strategies_section),
     ("compile_profile", compile_section),
-    ("compile_profile_spacecraft_strategies", compile_section),
+    ("compile_profile_before_run_candidates", compile_section),
+    ("hlo_anatomy_pendulum", hlo_anatomy_section),
     ("compile_profile_forecast5", compile_section),
     ("numpy_sweep", numpy_sweep_section),
     ("mpc_numpy", mpc_numpy_section),

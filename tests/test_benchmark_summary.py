@@ -124,3 +124,30 @@ def test_compile_profile_names_mpc_profiles_apart_from_lqr_ones(benchmark_script
     name = benchmark_script("compile_profile").profile_name
     assert [name("lqr", "none"), name("lqr", "all")] == ["none", "all"]
     assert [name("mpc", "none"), name("mpc", "all")] == ["mpc", "mpc/all"]
+
+
+def test_hlo_anatomy_finds_each_loop_and_what_its_body_reaches(benchmark_script):
+    import jax
+    import jax.numpy as jnp
+
+    anatomy = benchmark_script("hlo_anatomy")
+
+    def program(x):
+        def outer(carry, _):
+            inner = jax.lax.scan(
+                lambda c, _: (jnp.sin(c) * 2.0, None), carry, length=50
+            )
+            return inner[0] + 1.0, None
+
+        return jax.lax.scan(outer, x, length=40)[0]
+
+    text = jax.jit(program).lower(jnp.ones(8)).compile().as_text()
+    result = anatomy.anatomy(text, 5)
+    assert result["hlo_mb"] == round(len(text) / 1e6, 3)
+    assert len(result["loops"]) == 2
+    outer, inner = result["loops"]  # largest first: the outer body holds the inner
+    assert outer["mb"] > inner["mb"] > 0
+    assert "while" in inner["op_name"] and "while" in outer["op_name"]
+    assert sum(row["share"] for row in result["lines"].values()) == pytest.approx(
+        1.0, abs=0.01
+    )

@@ -102,21 +102,21 @@ def run_candidates(
     ``realised`` one: ``(forecasts, realised)``, ``realised[name] = (returns: (E,),
     diverged)``.
 
-    Candidates with the same policy function and params structure (the LQR's
-    ``source`` and ``ce``, and ``plain`` and ``refined``) run as one rollout
-    ``vmap``-ped over their stacked params, and a group's episodes, its evaluation
-    (where one of them needs it) and its forecast on every model from every forecast
-    state, as one flat batch of episodes: one loop where there were up to two a
-    candidate, which XLA compiles once. Each result equals the candidate's own
+    Candidates with the same policy function and params structure (``source``,
+    ``plain`` and ``refined`` of :func:`~jaxtransfer.experiments.candidates.evaluate`;
+    the LQR's ``ce`` has its own gain) run as one rollout ``vmap``-ped over their
+    stacked params, and a group's episodes, its evaluation (where one of them needs
+    it) and its forecast on every model from every forecast state, as one flat batch
+    of episodes: one loop where there were up to two a candidate, which XLA compiles
+    once. Each result equals the candidate's own
     :func:`forecast` and evaluation to float32 round-off."""
     count = jax.tree.leaves(models)[0].shape[0]
     states = x0s_forecast.shape[0]
+    repeat = lambda a: None if a is None else jnp.concatenate([a] * count)  # noqa: E731
     flat = {  # model j's episodes from the forecast states are j * states + k
         "fault": jax.tree.map(lambda a: jnp.repeat(a, states, axis=0), models),
-        "x0": jnp.concatenate([x0s_forecast] * count),
-        "key": None
-        if forecast_keys is None
-        else jnp.concatenate([forecast_keys] * count),
+        "x0": repeat(x0s_forecast),
+        "key": repeat(forecast_keys),
     }
     groups: dict = {}
     for name, candidate in candidates.items():
@@ -141,21 +141,13 @@ def run_candidates(
         params = jax.tree.map(
             lambda *p: jnp.stack(p), *(candidates[n].params for n in names)
         )
-        run = lambda p, fault, x0, key: episode_return(  # noqa: E731
-            env,
-            policy,
-            p,
-            fault,
-            x0,
-            clip=clip,
-            key=key,  # noqa: B023
-        )
-        per_candidate = lambda p: jax.vmap(run, (None, 0, 0, 0))(  # noqa: E731
-            p,
-            episodes["fault"],
-            episodes["x0"],
-            episodes["key"],  # noqa: B023
-        )
+
+        def per_candidate(p, policy=policy, episodes=episodes):
+            def run(fault, x0, key):
+                return episode_return(env, policy, p, fault, x0, clip=clip, key=key)
+
+            return jax.vmap(run)(episodes["fault"], episodes["x0"], episodes["key"])
+
         returns, hit = jax.vmap(per_candidate)(params)
         on_models = returns[:, evaluated:].reshape(len(names), count, states)
         for i, name in enumerate(names):
