@@ -1101,6 +1101,7 @@ def hlo_anatomy_section(result: dict) -> list[str]:
 SECTIONS = (
     ("suite_profile", suite_profile_section),
     ("default_sweep", default_sweep_section),
+    ("default_sweep_before_run_candidates", default_sweep_section),
     ("lapack_inline", lapack_inline_section),
     ("soa_rollout", soa_section),
     ("stages_once", stages_once_section),
