@@ -17,10 +17,11 @@ from jaxtransfer import plugins, tasks
 
 SWEEP_LISTS = {"system": "systems", "controller": "controllers"}
 """SweepConfig fields that the command line takes as comma-separated lists."""
-WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-"""XLA flags of each ``--workers`` process: one intra-op thread each, so that N
-workers share N cores (XLA still takes some of a second core: a process with these
-flags ran its chunks 1.4x faster unpinned than pinned to one core, docs/benchmarks.md)."""
+WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false"
+"""XLA flags of each ``--workers`` process: Eigen's kernels on one thread, so that N
+workers share N cores (XLA's own intra-op pool is not limited, and takes some of a
+second core: a process with this flag ran its chunks 1.4x faster unpinned than
+pinned to one core, docs/benchmarks.md)."""
 SWEEP_FILES = ("arrays.npz", "faults.csv", "summary.json")
 """What a sweep writes per system and controller (beside its ``chunks/``)."""
 TOP_FILES = (
@@ -178,7 +179,7 @@ def _run_workers(
     Worker ``k`` reruns this command with ``--worker k/count``: it computes the chunks
     ``i`` with ``i % count == k`` of every sweep (``run_sweep``'s striping, as hosts
     do), worker 0 waits for the others' chunk files and writes each sweep's arrays and
-    summary. Each gets one XLA thread (:data:`WORKER_XLA_FLAGS`) and, with ``pin``,
+    summary. Each gets Eigen on one thread (:data:`WORKER_XLA_FLAGS`) and, with ``pin``,
     one CPU (the ``k``-th of those this process may use, cyclically). This process
     only waits, then draws the figures; if a worker fails the others are stopped.
 
