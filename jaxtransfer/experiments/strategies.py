@@ -180,12 +180,14 @@ def refine_transform(
     learning_rate: float = 0.05,
     keys: jax.Array | None = None,
 ) -> Transform:
-    """``(S, M)`` after ``steps`` of Adam ascent on the mean return of the transformed
-    policy on the model ``(nominal system, model)`` from ``x0s`` (``keys``: their noise
-    keys under a noisy preset, the same at every step), starting at ``transform``. The
-    action limit is a straight-through clip (the forward pass clips, the gradient
-    passes through), so saturated steps still teach; the step size is relative to
-    ``max(|S|, |M|)``."""
+    """``(S, M)``: the best on the model of ``transform`` and the ``steps`` iterates of
+    Adam ascent from it on the mean return of the transformed policy on the model
+    ``(nominal system, model)`` from ``x0s`` (``keys``: their noise keys under a noisy
+    preset, the same at every step). The action limit is a straight-through clip (the
+    forward pass clips, the gradient passes through), so saturated steps still teach;
+    the step size is relative to ``max(|S|, |M|)``. Each iterate's return comes from
+    the pass that takes its gradient (the last gradient goes unused), so the rollout
+    is one loop."""
     limit = env.action_limit
 
     def policy(policy_params, x):
@@ -216,6 +218,5 @@ def refine_transform(
         return (optax.apply_updates(t, updates), state, best, best_loss), None
 
     init = (transform, tx.init(transform), transform, jnp.asarray(jnp.inf, jnp.float32))
-    (last, _, best, best_loss), _ = jax.lax.scan(step, init, length=steps)
-    final = loss(last)
-    return jax.tree.map(lambda a, b: jnp.where(final < best_loss, a, b), last, best)
+    (_, _, best, _), _ = jax.lax.scan(step, init, length=steps + 1)
+    return best
