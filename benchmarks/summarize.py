@@ -1113,6 +1113,7 @@ SECTIONS = (
     ("lqr_sweep_strategies_forecast10", strategies_section),
     ("compile_profile", compile_section),
     ("compile_profile_before_run_candidates", compile_section),
+    ("compile_profile_refine_one_loop", compile_section),
     ("hlo_anatomy_pendulum", hlo_anatomy_section),
     ("compile_profile_forecast5", compile_section),
     ("numpy_sweep", numpy_sweep_section),
