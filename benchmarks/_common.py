@@ -148,6 +148,16 @@ def finish(result: dict) -> dict:
     return result
 
 
+def report(result: dict, out: Path | None) -> None:
+    """:func:`finish` ``result``, print it as JSON and write it to ``out`` (if any)."""
+    import json
+
+    text = json.dumps(finish(result), indent=1)
+    print(text)
+    if out:
+        out.write_text(text + "\n")
+
+
 def figure(seconds: float, load_start: float, load_end: float, **extra) -> dict:
     """One timing with its load averages and the ``loaded`` mark."""
     return {

@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, finish, provenance, run_process  # noqa: E402
+from _common import ROOT, provenance, report, run_process  # noqa: E402
 
 
 def run(source: Path, out: Path, cache: Path) -> dict:
@@ -67,11 +67,7 @@ def main() -> None:
         }
         if args.keep:
             shutil.copytree(Path(tmp) / "cold", args.keep)
-    finish(result)
-    text = json.dumps(result, indent=1)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    report(result, args.out)
 
 
 if __name__ == "__main__":

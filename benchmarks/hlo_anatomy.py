@@ -17,13 +17,12 @@ reads the optimised HLO text back:
 
 import argparse
 import collections
-import json
 import re
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import chunk_config, finish, provenance  # noqa: E402
+from _common import chunk_config, provenance, report  # noqa: E402
 
 TABLES = ("FileNames", "FunctionNames", "FileLocations", "StackFrames")
 
@@ -160,11 +159,7 @@ def main() -> None:
     compiled = chunk_evaluator(env, config).lower(context, *batch).compile()
     result |= {"system": args.system, "strategy": args.strategy, "faults": args.faults}
     result |= anatomy(compiled.as_text(), args.top)
-    finish(result)
-    text = json.dumps(result, indent=1)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    report(result, args.out)
 
 
 if __name__ == "__main__":

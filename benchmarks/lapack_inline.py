@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, finish, load, provenance  # noqa: E402
+from _common import ROOT, load, provenance, report  # noqa: E402
 
 MODES = {
     "guarded": ({}, True),
@@ -133,11 +133,7 @@ def main() -> None:
         program: {mode: run_mode(program, mode, args.timeout) for mode in MODES}
         for program in programs
     }
-    finish(result)
-    text = json.dumps(result, indent=1)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    report(result, args.out)
 
 
 if __name__ == "__main__":

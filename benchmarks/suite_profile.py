@@ -66,7 +66,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from _common import ROOT, finish, provenance
+    from _common import ROOT, provenance, report
 
     result = provenance()
     with tempfile.TemporaryDirectory(prefix="jaxtransfer-suite-profile-") as folder:
@@ -103,11 +103,7 @@ def main() -> None:
             for name, row in slowest[: args.top]
         },
     }
-    finish(result)
-    text = json.dumps(result, indent=1)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    report(result, args.out)
 
 
 if __name__ == "__main__":
